@@ -1,0 +1,180 @@
+"""Model configuration: one frozen dataclass, presets in one dict.
+
+Parameter counts beside each preset are measured by ``abot-edge model-info``
+(and asserted for ``large`` in tests/export/test_model.py).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Every module of ABot-Recon takes this config.
+
+    Token layout of one frame in the decoder: ``[register(n_register),
+    camera(n_camera), patches(P)]``; ``T = n_register + n_camera + P``.
+    """
+
+    name: str = "tiny"
+    img_h: int = 112
+    img_w: int = 196
+    patch: int = 14
+    # encoder (DINOv2-style ViT with registers)
+    enc_dim: int = 64
+    enc_depth: int = 2
+    enc_heads: int = 2
+    enc_registers: int = 4
+    enc_pos_grid: int = 37  # pretrained pos-embed grid (DINOv2: 518 / 14)
+    # decoder (alternating frame / windowed causal temporal attention)
+    dec_dim: int = 64
+    dec_depth: int = 4
+    dec_heads: int = 2
+    n_register: int = 5
+    n_camera: int = 4
+    window: int = 12  # K: the current frame plus K-1 cached frames
+    rope_freq: float = 100.0
+    mlp_ratio: float = 4.0
+    # point / conf / camera decoders (Pi3 TransformerDecoder)
+    head_dim: int = 64
+    head_depth: int = 1
+    head_heads: int = 2
+    camera_dim: int = 32  # camera decoder output width = pose descriptor width Dz
+    pose_hidden: int = 128
+    # rotation refiner
+    refiner_dim: int = 32
+    refiner_heads: int = 2
+    refiner_kernel: int = 3
+    refiner_dilations: tuple[int, ...] = (1, 2, 4)
+    use_refiner: bool = True
+
+    def __post_init__(self) -> None:
+        if self.img_h % self.patch or self.img_w % self.patch:
+            raise ValueError(
+                f"{self.img_h=} and {self.img_w=} must be multiples of {self.patch=}"
+            )
+        for dim, heads, what in (
+            (self.enc_dim, self.enc_heads, "enc"),
+            (self.dec_dim, self.dec_heads, "dec"),
+            (self.head_dim, self.head_heads, "head"),
+            (self.refiner_dim, self.refiner_heads, "refiner"),
+        ):
+            if dim % heads:
+                raise ValueError(f"{what}_dim={dim} is not divisible by {what}_heads={heads}")
+        if self.dec_depth % 2:
+            raise ValueError(f"{self.dec_depth=} must be even (frame / temporal pairs)")
+        if self.window < 2:
+            raise ValueError(f"{self.window=} must be >= 2")
+        if (self.dec_dim // self.dec_heads) % 4:
+            raise ValueError("decoder head dim must be a multiple of 4 for 2-D RoPE")
+
+    # derived sizes -------------------------------------------------------
+    @property
+    def grid_h(self) -> int:
+        return self.img_h // self.patch
+
+    @property
+    def grid_w(self) -> int:
+        return self.img_w // self.patch
+
+    @property
+    def n_patches(self) -> int:
+        return self.grid_h * self.grid_w
+
+    @property
+    def n_special(self) -> int:
+        return self.n_register + self.n_camera
+
+    @property
+    def tokens_per_frame(self) -> int:
+        return self.n_special + self.n_patches
+
+    @property
+    def n_temporal_layers(self) -> int:
+        return self.dec_depth // 2
+
+    @property
+    def dec_head_dim(self) -> int:
+        return self.dec_dim // self.dec_heads
+
+    @property
+    def dense_dim(self) -> int:
+        """Width of the dense tokens G (concat of the last two decoder blocks)."""
+        return 2 * self.dec_dim
+
+    @property
+    def desc_dim(self) -> int:
+        return self.camera_dim
+
+    @property
+    def pair_dim(self) -> int:
+        """Width of the pairwise descriptor q = R(z_prev, z) = [x, y, y-x, x*y]."""
+        return 4 * self.camera_dim
+
+    @property
+    def receptive_field(self) -> int:
+        """Frames back (exclusive of the current one) that can influence frame i.
+
+        Each temporal layer reaches K-1 frames further through the cached KV of
+        frames that themselves attended K-1 frames back; the refiner's window
+        of K pairwise features reaches K more (pair i-K+1 needs frame i-K).
+        """
+        return (self.window - 1) * self.n_temporal_layers + (self.window if self.use_refiner else 1)
+
+    def with_(self, **changes) -> ModelConfig:
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["refiner_dilations"] = list(self.refiner_dilations)
+        return d
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ModelConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown config keys {sorted(unknown)}; known: {sorted(known)}")
+        d = dict(d)
+        if "refiner_dilations" in d:
+            d["refiner_dilations"] = tuple(d["refiner_dilations"])
+        return cls(**d)
+
+
+PRESETS: dict[str, ModelConfig] = {
+    # ~0.6M params; a streaming step takes a few ms on 2 CPU cores.
+    "tiny": ModelConfig(),
+    # ~12M params; the laptop-CPU size class.
+    "small": ModelConfig(
+        name="small", img_h=126, img_w=224, enc_dim=192, enc_depth=6, enc_heads=3,
+        dec_dim=192, dec_depth=8, dec_heads=3, head_dim=192, head_depth=2, head_heads=3,
+        camera_dim=128, pose_hidden=384, refiner_dim=64, refiner_heads=2,
+    ),
+    # ~190M params; DINOv2 ViT-B/14-like.
+    "base": ModelConfig(
+        name="base", img_h=280, img_w=504, enc_dim=768, enc_depth=12, enc_heads=12,
+        dec_dim=768, dec_depth=24, dec_heads=12, head_dim=768, head_depth=3, head_heads=12,
+        camera_dim=384, pose_hidden=2048, refiner_dim=192, refiner_heads=4,
+    ),
+    # The paper: ViT-L/14 with 4 registers, 36-block 1024-d decoder, 16 heads,
+    # Pi3 heads. ~996M without the refiner, refiner ~4.75M.
+    "large": ModelConfig(
+        name="large", img_h=280, img_w=504, enc_dim=1024, enc_depth=24, enc_heads=16,
+        dec_dim=1024, dec_depth=36, dec_heads=16, n_register=5, n_camera=4, window=12,
+        head_dim=1024, head_depth=5, head_heads=16, camera_dim=512, pose_hidden=5120,
+        refiner_dim=232, refiner_heads=4,
+    ),
+}
+
+
+def get_config(name: str) -> ModelConfig:
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ValueError(f"unknown config {name=}; presets: {sorted(PRESETS)}") from None

@@ -1,0 +1,134 @@
+"""Model package export: the four graphs, their manifest and checksums."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+import torch
+
+from .config import ModelConfig
+from .graphs import WRAPPERS, example_inputs, graph_specs
+from .info import graph_flops, param_counts
+from .model import ABotRecon
+
+log = logging.getLogger(__name__)
+
+SCHEMA_VERSION = 1
+PACKAGE_FORMAT = "abot-edge-package"
+OPSET = 20
+PRECISIONS = ("fp32", "fp16")
+# Per-precision tolerances checked by `abot-edge verify` (abs on poses/refiner,
+# abs on points relative to their scale). fp16 figures measured on tiny.
+TOLERANCE = {
+    "fp32": {"pose": 1e-4, "points_rel": 1e-4, "conf": 1e-3, "dw": 1e-4, "trajectory": 1e-3},
+    # tiny fp16 measured: pose 1.9e-3, points_rel 5.0e-3, conf 3.0e-3, dw 4.1e-4, trajectory 1.6e-2 (36 frames)
+    "fp16": {"pose": 1e-2, "points_rel": 2e-2, "conf": 2e-2, "dw": 5e-3, "trajectory": 1e-1},
+}
+SIZE_EXTERNAL = 1 << 30  # graphs over 1 GiB of weights go to external data (protobuf limit 2 GiB)
+
+
+def _convert_fp16(path: Path) -> None:
+    import onnx
+    from onnxruntime.transformers.float16 import convert_float_to_float16
+
+    m = onnx.load(str(path), load_external_data=True)
+    m16 = convert_float_to_float16(m, keep_io_types=True, disable_shape_infer=True)
+    _save(m16, path)
+
+
+def _save(model_proto, path: Path) -> None:
+    import onnx
+
+    big = model_proto.ByteSize() > SIZE_EXTERNAL if hasattr(model_proto, "ByteSize") else True
+    for f in path.parent.glob(path.name + ".data"):
+        f.unlink()
+    if big:
+        onnx.save_model(model_proto, str(path), save_as_external_data=True, all_tensors_to_one_file=True,
+                        location=path.name + ".data", size_threshold=1024)
+    else:
+        onnx.save_model(model_proto, str(path))
+
+
+def export_package(
+    model: ABotRecon,
+    out_dir: str | Path,
+    precision: str = "fp32",
+    source: dict | None = None,
+    progress=None,
+) -> dict:
+    """Export ``model`` as a package in ``out_dir``; returns the manifest."""
+    import onnx
+
+    from abot_edge.package import sha256_file
+
+    if precision not in PRECISIONS:
+        raise ValueError(f"unknown {precision=}; one of {PRECISIONS}")
+    cfg: ModelConfig = model.cfg
+    out = Path(out_dir)
+    tmp = out.with_name(out.name + ".partial")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    model = model.eval().float()
+    specs = graph_specs(cfg)
+    flops = graph_flops(model)
+    graphs, timings = {}, {}
+    for name, spec in specs.items():
+        t0 = time.perf_counter()
+        wrapper = WRAPPERS[name](model).eval()
+        path = tmp / f"{name}.onnx"
+        with torch.no_grad():
+            prog = torch.onnx.export(
+                wrapper, example_inputs(cfg, name), dynamo=True, opset_version=OPSET, optimize=True,
+                input_names=list(spec["inputs"]), output_names=list(spec["outputs"]), verbose=False,
+            )
+        proto = prog.model_proto
+        del prog
+        _save(proto, path)
+        del proto
+        if precision == "fp16":
+            _convert_fp16(path)
+        ext = [p.name for p in tmp.glob(f"{name}.onnx.data")]
+        graphs[name] = {
+            "file": path.name,
+            "external_data": ext,
+            "inputs": {k: {"shape": v, "dtype": "float32"} for k, v in spec["inputs"].items()},
+            "outputs": {k: {"shape": v, "dtype": "float32"} for k, v in spec["outputs"].items()},
+            "flops": flops[name],
+        }
+        timings[name] = round(time.perf_counter() - t0, 2)
+        log.info("exported %s in %.1fs", name, timings[name])
+        if progress:
+            progress(name, timings[name])
+    files = {p.name: sha256_file(p) for p in sorted(tmp.iterdir()) if p.is_file()}
+    manifest = {
+        "format": PACKAGE_FORMAT,
+        "schema_version": SCHEMA_VERSION,
+        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "config": cfg.to_dict(),
+        "resolution": [cfg.img_h, cfg.img_w],
+        "window": cfg.window,
+        "tokens_per_frame": cfg.tokens_per_frame,
+        "precision": precision,
+        "io_dtype": "float32",
+        "opset": OPSET,
+        "kv_layout": "slot-major [K, Lg, 2, heads, T, dh]; K-1 valid slots + 1 spare written in place",
+        "graphs": graphs,
+        "files": files,
+        "source": source or {"kind": "unknown"},
+        "params": param_counts(model),
+        "flops_per_frame": {"total": flops["per_frame"], "pose_only": flops["per_frame_pose_only"]},
+        "tolerance": TOLERANCE[precision],
+        "exporter": {"torch": torch.__version__, "onnx": onnx.__version__, "export_seconds": timings},
+    }
+    (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
+    if out.exists():
+        shutil.rmtree(out)
+    os.replace(tmp, out)  # a failed export never leaves a half package under the final name
+    return manifest

@@ -1,0 +1,89 @@
+"""``abot-edge verify``: a package against the PyTorch reference, frame by frame."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from .checkpoint import file_sha256, load_checkpoint
+from .config import ModelConfig
+from .geometry import compose_chain
+from .model import build_model
+
+
+def reference_for(package, checkpoint: str | None = None):
+    """Rebuild the torch model a package was exported from."""
+    src = package.manifest.get("source", {})
+    cfg = ModelConfig.from_dict(package.config)
+    if checkpoint is not None:
+        model, _ = load_checkpoint(checkpoint)
+        want = src.get("sha256")
+        if want and file_sha256(checkpoint) != want:
+            raise ValueError(f"{checkpoint=} sha256 differs from the package's source checkpoint {want}")
+        return model
+    if src.get("kind") != "random-init":
+        raise ValueError(f"package was exported from {src.get('kind')!r}; pass --checkpoint PATH")
+    return build_model(cfg, seed=int(src["seed"]), init=src.get("init", "unit"))
+
+
+def synthetic_frames(n: int, H: int, W: int, seed: int = 0) -> np.ndarray:
+    """A smoothly moving random texture (uint8 ``[n, H, W, 3]``): frames that
+    look alike from one to the next, as video does."""
+    rng = np.random.default_rng(seed)
+    big = rng.random((H * 2, W * 2, 3)).astype(np.float32)
+    import cv2
+
+    big = cv2.GaussianBlur(big, (0, 0), 3)
+    big = (big - big.min()) / (big.max() - big.min())
+    out = np.empty((n, H, W, 3), np.uint8)
+    for i in range(n):
+        dy, dx = int(H / 2 + H / 3 * np.sin(i / 7)), int(W / 2 * (1 + np.sin(i / 11)) / 2)
+        out[i] = (big[dy : dy + H, dx : dx + W] * 255).astype(np.uint8)
+    return out
+
+
+def verify_package(model_dir, frames: int = 36, checkpoint: str | None = None, provider: str = "cpu",
+                   seed: int = 0) -> dict:
+    from abot_edge import StreamingReconstructor
+
+    rec = StreamingReconstructor(model_dir, provider=provider)
+    pkg = rec.package
+    model = reference_for(pkg, checkpoint)
+    imgs = synthetic_frames(frames, pkg.height, pkg.width, seed)
+    state = model.init_state()
+    err = {"points_abs": 0.0, "points_rel": 0.0, "conf": 0.0, "pose": 0.0, "rot": 0.0, "trans": 0.0, "dw": 0.0}
+    T_ref, T_sdk = [], []
+    with torch.no_grad():
+        for i in range(frames):
+            r = rec.step(imgs[i])
+            x = torch.from_numpy(rec._image.copy())  # the exact model input the SDK built
+            o, state = model.step(x, state)
+            p_ref = o["points"][0].numpy()
+            d = np.abs(r.points_cam - p_ref)
+            err["points_abs"] = max(err["points_abs"], float(d.max()))
+            err["points_rel"] = max(err["points_rel"], float((d / (np.abs(p_ref) + 1.0)).max()))
+            err["conf"] = max(err["conf"], float(np.abs(r.conf - torch.sigmoid(o["conf"][0]).numpy()).max()))
+            if i > 0:
+                T = o["T_prev_cur"][0].double().numpy()
+                T_ref.append(T)
+                T_sdk.append(r.T_prev_cur)
+                err["rot"] = max(err["rot"], float(np.abs(r.T_prev_cur[:3, :3] - T[:3, :3]).max()))
+                err["trans"] = max(err["trans"], float(np.abs(r.T_prev_cur[:3, 3] - T[:3, 3]).max()))
+                err["dw"] = max(err["dw"], float(np.abs(r.dw - o["dw"][0].numpy()).max()))
+    err["pose"] = max(err["rot"], err["trans"])
+    traj_ref = compose_chain(torch.from_numpy(np.stack(T_ref))[None])[0].numpy()
+    traj_sdk = compose_chain(torch.from_numpy(np.stack(T_sdk))[None])[0].numpy()
+    err["trajectory"] = float(np.abs(traj_ref - traj_sdk).max())
+    tol = pkg.tolerance
+    checks = {
+        "pose": err["pose"] <= tol["pose"],
+        "points_rel": err["points_rel"] <= tol["points_rel"],
+        "conf": err["conf"] <= tol["conf"],
+        "dw": err["dw"] <= tol["dw"],
+        "trajectory": err["trajectory"] <= tol["trajectory"],
+    }
+    return {
+        "model_dir": str(model_dir), "frames": frames, "precision": pkg.precision, "window": pkg.window,
+        "max_abs_error": err, "tolerance": tol, "checks": checks, "ok": all(checks.values()),
+        "latency_ms": rec.graph_latency_ms(),
+    }

@@ -1,0 +1,151 @@
+"""Model packages: a directory with ``manifest.json`` and ONNX graphs.
+
+Loading never executes code from a package: the manifest is JSON, graphs are
+ONNX protobufs, and every file name the manifest mentions must resolve inside
+the package directory and match its sha256.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+from .errors import PackageError
+
+SCHEMA_VERSION = 1
+PACKAGE_FORMAT = "abot-edge-package"
+GRAPH_NAMES = ("encoder", "decoder_step", "dense_head", "refiner")
+REQUIRED_GRAPHS = ("encoder", "decoder_step", "dense_head")
+
+
+def sha256_file(path: Path, chunk: int = 1 << 22) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def safe_member(root: Path, name: str) -> Path:
+    """Resolve ``name`` inside ``root``; refuse absolute paths, ``..`` and links out."""
+    if not isinstance(name, str) or not name or Path(name).is_absolute() or "\\" in name:
+        raise PackageError(f"{str(root)!r}: manifest names file {name!r}, which is not a relative path")
+    p = (root / name).resolve()
+    if root.resolve() not in p.parents:
+        raise PackageError(f"{str(root)!r}: manifest names file {name!r}, which points outside the package")
+    return p
+
+
+@dataclass(frozen=True)
+class GraphSpec:
+    name: str
+    path: Path
+    inputs: dict[str, list[int]]
+    outputs: dict[str, list[int]]
+    flops: int
+
+
+@dataclass(frozen=True)
+class ModelPackage:
+    root: Path
+    manifest: dict
+    graphs: dict[str, GraphSpec]
+
+    @property
+    def config(self) -> dict:
+        return self.manifest["config"]
+
+    @property
+    def height(self) -> int:
+        return int(self.manifest["resolution"][0])
+
+    @property
+    def width(self) -> int:
+        return int(self.manifest["resolution"][1])
+
+    @property
+    def window(self) -> int:
+        return int(self.manifest["window"])
+
+    @property
+    def precision(self) -> str:
+        return self.manifest["precision"]
+
+    @property
+    def has_refiner(self) -> bool:
+        return "refiner" in self.graphs
+
+    @property
+    def tolerance(self) -> dict:
+        return self.manifest.get("tolerance", {})
+
+
+def load_package(model_dir: str | Path, verify_checksums: bool = True, resolution: tuple[int, int] | None = None) -> ModelPackage:
+    """Read and validate a package. Raises ``PackageError`` saying which file
+    is wrong and what was expected."""
+    root = Path(model_dir)
+    mpath = root / "manifest.json"
+    if not root.is_dir():
+        raise PackageError(f"model_dir={str(root)!r} is not a directory; export one with `abot-edge export ... --out DIR`")
+    if not mpath.is_file():
+        raise PackageError(f"model_dir={str(root)!r}: manifest.json missing; export one with `abot-edge export ... --out DIR`")
+    try:
+        manifest = json.loads(mpath.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise PackageError(f"{str(mpath)!r}: not valid JSON ({e})") from None
+    if not isinstance(manifest, dict):
+        raise PackageError(f"{str(mpath)!r}: expected a JSON object")
+    if manifest.get("format") != PACKAGE_FORMAT:
+        raise PackageError(f"{str(mpath)!r}: format={manifest.get('format')!r}, expected {PACKAGE_FORMAT!r}")
+    version = manifest.get("schema_version")
+    if version != SCHEMA_VERSION:
+        raise PackageError(
+            f"{str(mpath)!r}: unknown schema_version={version!r}; this SDK reads schema_version={SCHEMA_VERSION} "
+            "(re-export the package or upgrade abot-edge)"
+        )
+    for key in ("config", "resolution", "window", "precision", "graphs", "files"):
+        if key not in manifest:
+            raise PackageError(f"{str(mpath)!r}: required key {key!r} missing")
+    res = manifest["resolution"]
+    cfg = manifest["config"]
+    if [cfg.get("img_h"), cfg.get("img_w")] != list(res):
+        raise PackageError(f"{str(mpath)!r}: resolution {res} does not match config {cfg.get('img_h')}x{cfg.get('img_w')}")
+    if resolution is not None and tuple(resolution) != tuple(res):
+        raise PackageError(
+            f"{str(root)!r}: package resolution is {res[0]}x{res[1]}, but {resolution[0]}x{resolution[1]} was "
+            "requested; export a package at that resolution (`abot-edge export --height H --width W`)"
+        )
+    files = manifest["files"]
+    if not isinstance(files, dict):
+        raise PackageError(f"{str(mpath)!r}: 'files' must map file names to sha256")
+    for name, digest in files.items():
+        p = safe_member(root, name)
+        if not p.is_file():
+            raise PackageError(f"{str(root)!r}: file {name!r} listed in manifest.json is missing")
+        if verify_checksums:
+            found = sha256_file(p)
+            if found != digest:
+                raise PackageError(
+                    f"{str(root)!r}: checksum mismatch for {name!r}: expected sha256 {digest}, found {found} "
+                    "(the file is corrupted or was changed; re-export or re-download the package)"
+                )
+    graphs = {}
+    for gname, g in manifest["graphs"].items():
+        if gname not in GRAPH_NAMES:
+            raise PackageError(f"{str(mpath)!r}: unknown graph {gname!r}; known: {GRAPH_NAMES}")
+        for f in [g.get("file"), *g.get("external_data", [])]:
+            safe_member(root, f)
+            if f not in files:
+                raise PackageError(f"{str(mpath)!r}: graph {gname!r} file {f!r} has no checksum in 'files'")
+        graphs[gname] = GraphSpec(
+            name=gname, path=safe_member(root, g["file"]),
+            inputs={k: list(v["shape"]) for k, v in g["inputs"].items()},
+            outputs={k: list(v["shape"]) for k, v in g["outputs"].items()},
+            flops=int(g.get("flops", 0)),
+        )
+    missing = [g for g in REQUIRED_GRAPHS if g not in graphs]
+    if missing:
+        raise PackageError(f"{str(mpath)!r}: graphs {missing} missing")
+    return ModelPackage(root=root, manifest=manifest, graphs=graphs)

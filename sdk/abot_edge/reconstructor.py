@@ -1,0 +1,299 @@
+"""StreamingReconstructor: the per-frame API a robot runs.
+
+Per frame: encoder -> decoder_step (against the ring KV cache) -> relative
+pose (SVD in float64) -> refiner (rotation residual) -> SE(3) chain, and the
+dense head when asked. All buffers are preallocated once and bound through
+IOBinding; the cache never moves (each step writes one slot in place).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError, ProviderError
+from .package import ModelPackage, load_package
+from .preprocess import fit_to, to_rgb_float
+from .runtime import RuntimeConfig, make_session
+from .se3 import PoseChain, make_T, so3_exp, svd_orthogonalize, transform_points
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class FrameResult:
+    """One frame's outputs. Poses are float64, ``T_a_b`` maps b into a.
+
+    ``T_world_cam`` ``[4, 4]`` camera-to-world; ``T_prev_cur`` ``[4, 4]``
+    (None on the first frame after a reset); ``dw`` ``[3]`` refiner residual
+    (rad); ``points_cam`` ``[H, W, 3]`` float32 in the camera frame (OpenCV
+    axes, model units); ``conf`` ``[H, W]`` sigmoid confidence;
+    ``points_world`` ``[H, W, 3]``; ``image`` ``[H, W, 3]`` the model input.
+    """
+
+    index: int
+    timestamp: float | None
+    T_world_cam: np.ndarray
+    T_prev_cur: np.ndarray | None = None
+    dw: np.ndarray | None = None
+    points_cam: np.ndarray | None = None
+    conf: np.ndarray | None = None
+    points_world: np.ndarray | None = None
+    image: np.ndarray | None = None
+    latency_ms: dict = field(default_factory=dict)
+
+
+class KVRing:
+    """K slots of one frame's KV each (``[K, Lg, 2, heads, T, dh]``), K-1 valid.
+
+    Frame n goes to slot ``n % K``: that slot holds frame n-K, which has just
+    left the window, so it is masked invalid for the step that overwrites it.
+    """
+
+    def __init__(self, shape: list[int], dtype=np.float32):
+        self.K = shape[0]
+        self.buf = np.zeros(shape, dtype)  # zero-filled: masked slots stay finite
+        self.valid = np.zeros(self.K, np.float32)
+        self.n = 0
+
+    @property
+    def slot(self) -> int:
+        return self.n % self.K
+
+    def begin(self) -> int:
+        self.valid[self.slot] = 0.0
+        return self.slot
+
+    def commit(self) -> None:
+        self.valid[self.slot] = 1.0
+        self.n += 1
+
+    def reset(self) -> None:
+        self.buf.fill(0)
+        self.valid.fill(0)
+        self.n = 0
+
+    def n_valid(self) -> int:
+        return int(self.valid.sum())
+
+
+class _Bound:
+    """One graph's session and IOBinding over caller-owned numpy buffers."""
+
+    def __init__(self, path: Path, rc: RuntimeConfig):
+        self.sess = make_session(path, rc)
+        self.io = self.sess.io_binding()
+        self.inputs = [i.name for i in self.sess.get_inputs()]
+        self.outputs = [o.name for o in self.sess.get_outputs()]
+        self.ms_total = 0.0
+        self.calls = 0
+
+    def bind(self, inputs: dict[str, np.ndarray], outputs: dict[str, np.ndarray]) -> None:
+        for name, arr in inputs.items():
+            self._check(arr, name)
+            self.io.bind_input(name, "cpu", 0, np.float32, list(arr.shape), arr.ctypes.data)
+        for name, arr in outputs.items():
+            self._check(arr, name)
+            self.io.bind_output(name, "cpu", 0, np.float32, list(arr.shape), arr.ctypes.data)
+
+    @staticmethod
+    def _check(arr: np.ndarray, name: str) -> None:
+        # ORT writes bound outputs as contiguous bytes: a strided view would be corrupted.
+        if not arr.flags.c_contiguous or arr.dtype != np.float32:
+            raise RuntimeError(f"buffer {name!r} must be C-contiguous float32")
+
+    def run(self) -> float:
+        t = time.perf_counter()
+        self.sess.run_with_iobinding(self.io)
+        ms = (time.perf_counter() - t) * 1e3
+        self.ms_total += ms
+        self.calls += 1
+        return ms
+
+
+class StreamingReconstructor:
+    """Streaming ABot-Recon over an ONNX model package.
+
+    ``provider``: cpu | cuda | tensorrt | migraphx | rocm. ``pose_only`` skips
+    the dense head; ``dense_every=n`` runs it on every n-th frame. ``color``
+    says what the frames are (rgb, bgr, gray). Memory is fixed at
+    construction: nothing grows with the length of the stream.
+    """
+
+    def __init__(
+        self,
+        model_dir: str | Path,
+        provider: str = "cpu",
+        pose_only: bool = False,
+        dense_every: int = 1,
+        threads: int | None = None,
+        fallback_to_cpu: bool = False,
+        color: str = "rgb",
+        conf_threshold: float = 0.1,
+        keep_image: bool = False,
+        verify_checksums: bool = True,
+    ):
+        if dense_every < 1:
+            raise ValueError(f"{dense_every=} must be >= 1")
+        self.package: ModelPackage = load_package(model_dir, verify_checksums=verify_checksums)
+        self.rc = RuntimeConfig(provider=provider, threads=threads, fallback_to_cpu=fallback_to_cpu)
+        if provider != "cpu":
+            # Buffers below are host memory; on GPU ORT copies the cache per
+            # call unless device buffers are used (see DESIGN §4). Refuse to
+            # pretend: the device-resident ring is only implemented for CPU.
+            log.warning("provider %s: KV ring is host memory in this version (copied per step)", provider)
+        self.pose_only = pose_only
+        self.dense_every = dense_every
+        self.color = color
+        self.conf_threshold = conf_threshold
+        self.keep_image = keep_image
+        pkg = self.package
+        self.H, self.W, self.K = pkg.height, pkg.width, pkg.window
+        g = pkg.graphs
+        try:
+            self._enc = _Bound(g["encoder"].path, self.rc)
+            self._dec = _Bound(g["decoder_step"].path, self.rc)
+            self._dense = None if pose_only else _Bound(g["dense_head"].path, self.rc)
+            self._ref = _Bound(g["refiner"].path, self.rc) if pkg.has_refiner else None
+        except ProviderError:
+            raise
+        d_in, d_out = g["decoder_step"].inputs, g["decoder_step"].outputs
+        z = lambda shape: np.zeros(shape, np.float32)  # noqa: E731
+        self._image = z(g["encoder"].inputs["image"])
+        self._tokens = z(g["encoder"].outputs["patch_tokens"])
+        self.ring = KVRing(d_in["kv_cache"])
+        self._hidden = [z(d_out["hidden"]), z(d_out["hidden"])]  # ping-pong: this frame, previous frame
+        self._z = [z(d_out["z"]), z(d_out["z"])]
+        self._q = z(d_out["q"])
+        self._rot9 = z(d_out["rot9"])
+        self._trans = z(d_out["trans"])
+        self._points = z(g["dense_head"].outputs["points"])
+        self._conf = z(g["dense_head"].outputs["conf"])
+        if self._ref is not None:
+            r_in = g["refiner"].inputs
+            self._f_hist = z(r_in["f_hist"])
+            self._f_valid = z(r_in["f_valid"])
+            self._dw = z(g["refiner"].outputs["dw"])
+            self._f = z(g["refiner"].outputs["f"])
+        self._enc.bind({"image": self._image}, {"patch_tokens": self._tokens})
+        if self._dense is not None:
+            self._dense_out = {"points": self._points, "conf": self._conf}
+        self.chain = PoseChain()
+        self.stats = {"frames": 0, "skipped": 0, "size_changes": 0, "dense_frames": 0}
+        self._last_ts: float | None = None
+        self._last_size: tuple[int, int] | None = None
+        self.index = 0
+
+    # -------------------------------------------------------------- control
+    def reset(self) -> None:
+        """Start a new stream: empty cache, identity pose, frame index 0."""
+        self.ring.reset()
+        for b in (*self._hidden, *self._z):
+            b.fill(0)
+        if self._ref is not None:
+            self._f_hist.fill(0)
+            self._f_valid.fill(0)
+        self.chain.reset()
+        self._last_ts = None
+        self._last_size = None
+        self.index = 0
+
+    def close(self) -> None:
+        self._enc = self._dec = self._dense = self._ref = None
+
+    def __enter__(self) -> StreamingReconstructor:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def graph_latency_ms(self) -> dict[str, float]:
+        out = {}
+        for name, b in (("encoder", self._enc), ("decoder_step", self._dec), ("dense_head", self._dense),
+                        ("refiner", self._ref)):
+            if b is not None and b.calls:
+                out[name] = b.ms_total / b.calls
+        return out
+
+    # ----------------------------------------------------------------- step
+    def prepare(self, image) -> np.ndarray:
+        """Validate and convert a frame to the model input ``[H, W, 3]``
+        float32 (raises ``InputError``; never touches the stream state)."""
+        rgb = to_rgb_float(image, self.color)
+        return fit_to(rgb, self.H, self.W)
+
+    def step(self, image, timestamp: float | None = None) -> FrameResult:
+        """Process one frame. Bad input raises ``InputError`` and leaves the
+        stream exactly as it was (the caller counts the skip and goes on)."""
+        if self._enc is None:
+            raise InputError("step() after close()")
+        if timestamp is not None:
+            if not np.isfinite(timestamp):
+                self.stats["skipped"] += 1
+                raise InputError(f"{timestamp=} is not finite")
+            if self._last_ts is not None and timestamp <= self._last_ts:
+                self.stats["skipped"] += 1
+                raise InputError(f"{timestamp=} is not after the previous frame's {self._last_ts}; frame dropped")
+        try:
+            frame = self.prepare(image)
+        except InputError:
+            self.stats["skipped"] += 1
+            raise
+        size = np.shape(image)[:2]
+        if self._last_size is not None and size != self._last_size:
+            self.stats["size_changes"] += 1
+        self._last_size = size
+        self._image[0] = frame.transpose(2, 0, 1)
+        lat = {"encoder": self._enc.run()}
+
+        n = self.index
+        cur, prev = self._hidden[n % 2], self._hidden[(n - 1) % 2]
+        z_cur, z_prev = self._z[n % 2], self._z[(n - 1) % 2]
+        slot = self.ring.begin()
+        self._dec.bind(
+            {"patch_tokens": self._tokens, "kv_cache": self.ring.buf, "kv_valid": self.ring.valid, "z_prev": z_prev},
+            {"kv_new": self.ring.buf[slot], "hidden": cur, "z": z_cur, "q": self._q, "rot9": self._rot9,
+             "trans": self._trans},
+        )
+        lat["decoder_step"] = self._dec.run()
+        self.ring.commit()
+
+        T_prev_cur = dw = None
+        if n > 0:
+            R = svd_orthogonalize(self._rot9[0].astype(np.float64))
+            if self._ref is not None:
+                self._ref.bind(
+                    {"q": self._q, "hidden_prev": prev, "hidden": cur, "f_hist": self._f_hist, "f_valid": self._f_valid},
+                    {"dw": self._dw, "f": self._f},
+                )
+                lat["refiner"] = self._ref.run()
+                dw = self._dw[0].astype(np.float64)
+                R = R @ so3_exp(dw)
+                self._f_hist[:-1] = self._f_hist[1:]
+                self._f_valid[:-1] = self._f_valid[1:]
+                self._f_hist[-1] = self._f[0]
+                self._f_valid[-1] = 1.0
+            T_prev_cur = make_T(R, self._trans[0].astype(np.float64))
+            T_world_cam = self.chain.push(T_prev_cur)
+        else:
+            T_world_cam = self.chain.T_world_cur.copy()
+
+        res = FrameResult(index=n, timestamp=timestamp, T_world_cam=T_world_cam, T_prev_cur=T_prev_cur, dw=dw,
+                          latency_ms=lat)
+        if self._dense is not None and n % self.dense_every == 0:
+            self._dense.bind({"hidden": cur}, self._dense_out)
+            lat["dense_head"] = self._dense.run()
+            res.points_cam = self._points[0].copy()
+            res.conf = 1.0 / (1.0 + np.exp(-self._conf[0]))
+            res.points_world = transform_points(T_world_cam, res.points_cam)
+            self.stats["dense_frames"] += 1
+        if self.keep_image:
+            res.image = frame
+        self._last_ts = timestamp if timestamp is not None else self._last_ts
+        self.index += 1
+        self.stats["frames"] += 1
+        return res
