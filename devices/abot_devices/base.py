@@ -1,0 +1,35 @@
+"""The source protocol: an iterator of ``Frame``s with open/close."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Frame:
+    image: np.ndarray  # RGB uint8 [H, W, 3]
+    t_ns: int  # capture time, nanoseconds (container / device clock)
+    index: int  # frame number at the source (gaps = frames the source dropped)
+
+
+class FrameSource:
+    """Base class: ``with source: for frame in source: ...``."""
+
+    stats: dict
+
+    def open(self) -> FrameSource:
+        return self
+
+    def close(self) -> None:
+        pass
+
+    def __enter__(self):
+        return self.open()
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def __iter__(self):
+        raise NotImplementedError

@@ -1,0 +1,155 @@
+"""OpenCV sources: video files, image folders, webcams (``webcam:N``), RTSP."""
+
+from __future__ import annotations
+
+import logging
+import re
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from abot_edge.errors import SourceError
+
+from .base import Frame, FrameSource
+
+log = logging.getLogger(__name__)
+IMAGE_EXT = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm"}
+
+
+def natural_key(name: str):
+    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
+
+
+class FolderSource(FrameSource):
+    """Images of a folder in natural order. Timestamps come from
+    ``timestamps.txt`` (``name t_ns`` per line, written by ``abot-edge record``)
+    when present, otherwise frame index / ``fps``."""
+
+    def __init__(self, folder: str | Path, fps: float = 30.0):
+        self.folder = Path(folder)
+        if not self.folder.is_dir():
+            raise SourceError(f"{str(self.folder)!r} is not a folder of images")
+        self.files = sorted((p for p in self.folder.iterdir() if p.suffix.lower() in IMAGE_EXT),
+                            key=lambda p: natural_key(p.name))
+        if not self.files:
+            raise SourceError(f"{str(self.folder)!r} holds no images ({sorted(IMAGE_EXT)})")
+        self.fps = fps
+        self.t_ns = {}
+        ts = self.folder / "timestamps.txt"
+        if ts.is_file():
+            for ln in ts.read_text().splitlines():
+                parts = ln.split()
+                if len(parts) == 2 and not ln.startswith("#"):
+                    self.t_ns[parts[0]] = int(parts[1])
+        self.stats = {"frames": 0, "unreadable": 0}
+
+    def __iter__(self):
+        for i, p in enumerate(self.files):
+            img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+            if img is None:
+                self.stats["unreadable"] += 1
+                log.warning("unreadable image %s skipped", p)
+                continue
+            if img.dtype != np.uint8:
+                img = (img / (65535.0 if img.dtype == np.uint16 else img.max() or 1) * 255).astype(np.uint8)
+            if img.ndim == 2:
+                img = cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
+            elif img.shape[2] == 4:
+                img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
+            else:
+                img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+            self.stats["frames"] += 1
+            yield Frame(img, self.t_ns.get(p.name, int(round(i * 1e9 / self.fps))), i)
+
+
+class OpenCVSource(FrameSource):
+    """cv2.VideoCapture over a file, a webcam index or a stream URL.
+
+    Live sources reconnect with exponential backoff when the stream drops;
+    frames whose timestamp does not advance are counted as duplicates and
+    dropped, gaps larger than 1.5 frame periods are counted as drops.
+    """
+
+    def __init__(self, target: str | int, live: bool | None = None, max_reconnects: int = 5, backoff_s: float = 0.5):
+        self.target = target
+        self.live = live if live is not None else not (isinstance(target, str) and Path(target).is_file())
+        self.max_reconnects = max_reconnects
+        self.backoff_s = backoff_s
+        self.cap = None
+        self.stats = {"frames": 0, "duplicates": 0, "dropped": 0, "reconnects": 0}
+
+    def open(self):
+        if isinstance(self.target, str) and not self.live and not Path(self.target).exists():
+            raise SourceError(f"video file {self.target!r} does not exist")
+        self.cap = cv2.VideoCapture(self.target)
+        if not self.cap.isOpened():
+            raise SourceError(f"cannot open {self.target!r} with OpenCV (codec, device index or URL wrong?)")
+        self.fps = self.cap.get(cv2.CAP_PROP_FPS) or 30.0
+        return self
+
+    def close(self):
+        if self.cap is not None:
+            self.cap.release()
+            self.cap = None
+
+    def __iter__(self):
+        if self.cap is None:
+            self.open()
+        index, last_ns, t0 = 0, None, time.monotonic_ns()
+        period = 1e9 / self.fps if self.fps > 0 else None
+        failures = 0
+        while True:
+            ok, img = self.cap.read()
+            if not ok:
+                if not self.live:
+                    return
+                failures += 1
+                if failures > self.max_reconnects:
+                    raise SourceError(f"{self.target!r}: stream lost after {self.max_reconnects} reconnects")
+                time.sleep(self.backoff_s * 2 ** (failures - 1))
+                self.cap.release()
+                self.cap = cv2.VideoCapture(self.target)
+                self.stats["reconnects"] += 1
+                continue
+            failures = 0
+            if self.live:
+                t_ns = time.monotonic_ns() - t0
+            else:
+                msec = self.cap.get(cv2.CAP_PROP_POS_MSEC)
+                t_ns = int(round(msec * 1e6)) if msec > 0 or index == 0 else int(round(index * (period or 0)))
+            if last_ns is not None:
+                if t_ns <= last_ns:
+                    self.stats["duplicates"] += 1
+                    index += 1
+                    continue
+                if period and t_ns - last_ns > 1.5 * period:
+                    self.stats["dropped"] += int(round((t_ns - last_ns) / period)) - 1
+            last_ns = t_ns
+            if img.ndim == 2:
+                img = cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
+            else:
+                img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+            self.stats["frames"] += 1
+            yield Frame(img, t_ns, index)
+            index += 1
+
+
+def open_source(spec: str) -> FrameSource:
+    """``file.mp4`` | ``dir/`` | ``webcam:N`` | ``rtsp://...`` | ``http(s)://...``."""
+    if spec.startswith("webcam:"):
+        try:
+            return OpenCVSource(int(spec.split(":", 1)[1]), live=True)
+        except ValueError:
+            raise SourceError(f"{spec=}: expected webcam:N with an integer N") from None
+    if re.match(r"^(rtsp|rtmp|http|https)://", spec):
+        return OpenCVSource(spec, live=True)
+    if spec in ("oak",) or spec.startswith(("oak:", "sim")):
+        raise SourceError(f"source {spec!r} is not implemented in this version (see issue 6); use a file, folder or webcam:N")
+    p = Path(spec)
+    if p.is_dir():
+        return FolderSource(p)
+    if p.is_file():
+        return OpenCVSource(str(p), live=False)
+    raise SourceError(f"source {spec!r}: no such file or folder (or use webcam:N / rtsp://...)")
