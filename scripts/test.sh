@@ -1,0 +1,11 @@
+#!/usr/bin/env bash
+# The test command of the README: set up .venv, run the default (CPU, fast) suite.
+# Extra arguments go to pytest (e.g. `-m slow` for the slow tests).
+set -uo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/.."
+source scripts/env.sh || exit 1
+.venv/bin/python -m ruff check sdk devices export tests || exit 1
+.venv/bin/python -m pytest -q -p no:cacheprovider "$@"
+rc=$?
+if [ "$rc" -eq 5 ]; then echo "abot-edge: pytest collected no tests - failing" >&2; exit 1; fi
+exit "$rc"

@@ -1,0 +1,213 @@
+import json
+
+import pytest
+import torch
+
+from abot_export.checkpoint import load_checkpoint, load_pi3, pi3_key_shapes, save_checkpoint
+from abot_export.config import PRESETS, ModelConfig, get_config
+from abot_export.geometry import so3_exp, so3_log, svd_orthogonalize
+from abot_export.info import model_info
+from abot_export.model import ABotRecon, build_model
+
+STEP_KEYS = ("points", "conf", "z", "rot_init", "rot", "trans", "dw", "T_prev_cur")
+
+
+def _clip(cfg, S, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    return torch.rand(1, S, 3, cfg.img_h, cfg.img_w, generator=g)
+
+
+def _stream(model, imgs, start=0):
+    state, outs = model.init_state(), []
+    for i in range(start, imgs.shape[1]):
+        o, state = model.step(imgs[:, i], state)
+        outs.append(o)
+    return outs, state
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    return build_model(get_config("tiny"), seed=0, init="unit")
+
+
+def test_streaming_equals_sequence(tiny):
+    cfg = tiny.cfg
+    S = 3 * cfg.window
+    imgs = _clip(cfg, S)
+    with torch.no_grad():
+        seq = tiny.forward_sequence(imgs)
+    outs, _ = _stream(tiny, imgs)
+    worst = {}
+    for i, o in enumerate(outs):
+        for k in STEP_KEYS:
+            if k in ("points", "conf", "z"):
+                ref = seq[k][:, i]
+            elif i == 0:
+                assert o[k] is None
+                continue
+            else:
+                ref = seq[k][:, i - 1]
+            worst[k] = max(worst.get(k, 0.0), (o[k] - ref).abs().max().item())
+    assert set(worst) == set(STEP_KEYS)
+    assert max(worst.values()) <= 1e-4, worst
+    # the signals are real numbers, not values shrunk to ~0 by the init
+    assert seq["dw"].abs().mean() > 1e-3 and seq["trans"].abs().mean() > 1e-2
+
+
+def test_window_gather_equals_block_causal_mask(tiny):
+    imgs = _clip(tiny.cfg, 15, seed=2)
+    with torch.no_grad():
+        a = tiny.forward_sequence(imgs, attn_impl="window")
+        b = tiny.forward_sequence(imgs, attn_impl="mask")
+    for k in ("points", "z", "T_prev_cur", "dw"):
+        assert (a[k] - b[k]).abs().max() <= 1e-5, k
+    with pytest.raises(ValueError, match="attn_impl"):
+        tiny.forward_sequence(imgs[:, :2], attn_impl="dense")
+
+
+def test_locality_nothing_leaks_beyond_receptive_field():
+    # Frame i attends frames i-K+1..i at every temporal layer; the cached KV of
+    # those frames carries what they attended, so influence reaches back
+    # receptive_field frames (K-1 per temporal layer, plus the refiner's K).
+    cfg = get_config("tiny").with_(window=4)
+    model = build_model(cfg, seed=0, init="unit")
+    rf = cfg.receptive_field
+    S = rf + 6
+    imgs = _clip(cfg, S, seed=3)
+    i = S - 1
+    full, _ = _stream(model, imgs)
+    late, _ = _stream(model, imgs, start=i - rf)
+    for k in ("points", "z", "T_prev_cur", "dw"):
+        assert (full[i][k] - late[-1][k]).abs().max() <= 1e-5, k
+    # ...and the window is real: changing a frame inside it changes frame i.
+    pert = imgs.clone()
+    pert[:, i - cfg.window + 1] = torch.rand_like(pert[:, 0])
+    moved, _ = _stream(model, pert)
+    assert (moved[-1]["T_prev_cur"] - full[i]["T_prev_cur"]).abs().max() > 1e-4
+
+
+def test_state_holds_exactly_k_minus_1_frames(tiny):
+    cfg = tiny.cfg
+    K = cfg.window
+    imgs = _clip(cfg, 2, seed=4)
+    state = tiny.init_state()
+    for n in range(10 * K):
+        _, state = tiny.step(imgs[:, n % 2], state)
+        assert state.cached_frames() == min(n + 1, K - 1)
+    assert len(state.kv) == cfg.n_temporal_layers
+    for k, v in state.kv:
+        assert tuple(k.shape) == (1, K - 1, cfg.dec_heads, cfg.tokens_per_frame, cfg.dec_head_dim)
+        assert k.shape == v.shape
+    assert tuple(state.f_hist.shape) == (1, K - 1, cfg.refiner_dim)
+    assert state.n_frames == 10 * K
+
+
+def test_documented_output_shapes(tiny):
+    cfg = tiny.cfg
+    B, S, H, W = 2, 3, cfg.img_h, cfg.img_w
+    with torch.no_grad():
+        out = tiny.forward_sequence(torch.rand(B, S, 3, H, W))
+    expect = {
+        "points": (B, S, H, W, 3), "conf": (B, S, H, W), "z": (B, S, cfg.camera_dim),
+        "rot_init": (B, S - 1, 3, 3), "trans": (B, S - 1, 3), "dw": (B, S - 1, 3),
+        "rot": (B, S - 1, 3, 3), "T_prev_cur": (B, S - 1, 4, 4),
+    }
+    assert {k: tuple(v.shape) for k, v in out.items()} == expect
+    eye = torch.eye(3).expand(B, S - 1, 3, 3)
+    assert (out["rot"] @ out["rot"].transpose(-1, -2) - eye).abs().max() < 1e-5
+    assert (out["points"][..., 2] > 0).all()  # z = exp(.)
+
+
+def _reference_shapes(shared_dir):
+    path = shared_dir / "reference" / "pi3_state_dict_shapes.json"
+    if not path.is_file():
+        pytest.skip(f"{path} not available")
+    return {k: tuple(v) for k, v in json.loads(path.read_text()).items()}
+
+
+def test_large_matches_paper_sizes_and_pi3_names(shared_dir):
+    cfg = get_config("large")
+    with torch.device("meta"):
+        model = ABotRecon(cfg)
+    n_all = sum(p.numel() for p in model.parameters())
+    n_ref = sum(p.numel() for p in model.refiner.parameters())
+    assert abs((n_all - n_ref) - 996e6) / 996e6 <= 0.03, n_all - n_ref
+    assert abs(n_ref - 4.75e6) / 4.75e6 <= 0.10, n_ref
+    ref = _reference_shapes(shared_dir)
+    assert sum(torch.Size(s).numel() for s in ref.values()) == 958_696_738
+    # our Pi3 description reproduces the real checkpoint's list exactly...
+    assert pi3_key_shapes(cfg) == ref
+    # ...and every Pi3 tensor has a home of the same shape in our model
+    own = {k: tuple(v.shape) for k, v in model.state_dict().items()}
+    bad = {k: (s, own.get(k)) for k, s in ref.items() if own.get(k) != s}
+    assert not bad, list(bad.items())[:5]
+    fresh = sorted({k.split(".")[0] for k in own if k not in ref})
+    assert fresh == ["camera_token", "pose_head", "refiner"]
+
+
+def test_pi3_style_checkpoint_tiny_round_trip(tmp_path, tiny):
+    from safetensors.torch import save_file
+
+    shapes = pi3_key_shapes(tiny.cfg)
+    g = torch.Generator().manual_seed(5)
+    state = {k: torch.randn(s, generator=g) for k, s in shapes.items()}
+    path = tmp_path / "pi3_tiny.safetensors"
+    save_file(state, str(path))
+    model = build_model(tiny.cfg, seed=1)
+    report = load_pi3(model, path).summary()
+    assert report["n_unexpected"] == 0 and report["n_shape_mismatch"] == 0
+    assert report["n_loaded"] == len(shapes)
+    assert report["fresh_modules"] == ["camera_token", "pose_head", "refiner"]
+    assert torch.equal(model.state_dict()["decoder.1.attn.q_norm.weight"], state["decoder.1.attn.q_norm.weight"])
+    # a key that does not fit is reported, not silently dropped
+    state["point_head.proj.weight"] = torch.zeros(5, 5)
+    state["something_else"] = torch.zeros(1)
+    save_file(state, str(path))
+    r2 = load_pi3(build_model(tiny.cfg), path).summary()
+    assert r2["unexpected"] == ["something_else"]
+    assert r2["shape_mismatch"][0]["key"] == "point_head.proj.weight"
+
+
+def test_own_checkpoint_round_trip(tmp_path, tiny):
+    path = save_checkpoint(tiny, tmp_path / "ckpt.safetensors", extra={"step": 3})
+    model, extra = load_checkpoint(path)
+    assert extra == {"step": 3} and model.cfg == tiny.cfg
+    for k, v in tiny.state_dict().items():
+        assert torch.equal(v, model.state_dict()[k]), k
+    assert json.loads(path.with_suffix(".json").read_text())["name"] == "tiny"
+    with pytest.raises(ValueError, match="pickle"):
+        load_checkpoint(tmp_path / "ckpt.json")
+
+
+def test_config_presets_and_errors():
+    assert set(PRESETS) == {"tiny", "small", "base", "large"}
+    assert ModelConfig.from_dict(PRESETS["small"].to_dict()) == PRESETS["small"]
+    with pytest.raises(ValueError, match="unknown config"):
+        get_config("huge")
+    with pytest.raises(ValueError, match="multiples"):
+        ModelConfig(img_h=100)
+    with pytest.raises(ValueError, match="unknown config keys"):
+        ModelConfig.from_dict({"nope": 1})
+
+
+def test_model_info_tiny_counts_and_flops():
+    info = model_info(get_config("tiny"))
+    with torch.device("meta"):
+        n = sum(p.numel() for p in ABotRecon(get_config("tiny")).parameters())
+    assert info["params"]["total"] == n
+    f = info["flops"]
+    assert f["per_frame"] == f["encoder"] + f["decoder_step"] + f["dense_head"] + f["refiner"]
+    assert f["decoder_step"] > f["encoder"] > 0
+    assert info["tokens_per_frame"] == 5 + 4 + 8 * 14
+
+
+def test_so3_helpers():
+    g = torch.Generator().manual_seed(0)
+    w = torch.randn(50, 3, generator=g, dtype=torch.float64)
+    R = so3_exp(w)
+    assert (R @ R.transpose(-1, -2) - torch.eye(3, dtype=torch.float64)).abs().max() < 1e-12
+    w_small = w * 1e-6
+    assert (so3_log(so3_exp(w_small)) - w_small).abs().max() < 1e-12
+    wn = w / w.norm(dim=-1, keepdim=True) * 1.3
+    assert (so3_log(so3_exp(wn)) - wn).abs().max() < 1e-9
+    assert (svd_orthogonalize(R.reshape(50, 9) * 3.0) - R).abs().max() < 1e-9

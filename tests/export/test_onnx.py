@@ -1,0 +1,124 @@
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from abot_edge import PackageError, load_package
+from abot_export.verify import verify_package
+
+
+def test_verify_tiny_fp32_over_3k_frames(tiny_package):
+    report = verify_package(tiny_package, frames=36)
+    assert report["ok"], report
+    err = report["max_abs_error"]
+    assert err["pose"] <= 1e-4 and err["dw"] <= 1e-4 and err["trajectory"] <= 1e-3
+    assert report["frames"] == 36 > report["window"]
+
+
+def test_manifest_contents(tiny_package):
+    m = json.loads((tiny_package / "manifest.json").read_text())
+    assert m["schema_version"] == 1 and m["precision"] == "fp32" and m["window"] == 12
+    assert set(m["graphs"]) == {"encoder", "decoder_step", "dense_head", "refiner"}
+    kv = m["graphs"]["decoder_step"]["inputs"]["kv_cache"]["shape"]
+    assert kv == [12, 2, 2, 2, 121, 32]  # slot-major: [K, Lg, 2, heads, T, dh]
+    assert all(len(h) == 64 for h in m["files"].values())
+    assert m["source"] == {"kind": "random-init", "seed": 7, "init": "unit"}
+    assert m["flops_per_frame"]["total"] == sum(g["flops"] for g in m["graphs"].values())
+
+
+@pytest.fixture
+def pkg_copy(tiny_package, tmp_path):
+    dst = tmp_path / "pkg"
+    shutil.copytree(tiny_package, dst)
+    return dst
+
+
+def _edit_manifest(pkg, fn):
+    p = pkg / "manifest.json"
+    m = json.loads(p.read_text())
+    fn(m)
+    p.write_text(json.dumps(m))
+
+
+def test_corrupted_graph_is_rejected(pkg_copy):
+    f = pkg_copy / "decoder_step.onnx"
+    data = bytearray(f.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    f.write_bytes(bytes(data))
+    with pytest.raises(PackageError, match=r"checksum mismatch for 'decoder_step.onnx': expected sha256 [0-9a-f]{64}, found"):
+        load_package(pkg_copy)
+
+
+def test_missing_file_is_rejected(pkg_copy):
+    (pkg_copy / "refiner.onnx").unlink()
+    with pytest.raises(PackageError, match="'refiner.onnx' listed in manifest.json is missing"):
+        load_package(pkg_copy)
+
+
+def test_unknown_schema_version_is_rejected(pkg_copy):
+    _edit_manifest(pkg_copy, lambda m: m.update(schema_version=99))
+    with pytest.raises(PackageError, match="unknown schema_version=99"):
+        load_package(pkg_copy)
+
+
+def test_path_outside_package_is_rejected(pkg_copy, tmp_path):
+    (tmp_path / "evil.onnx").write_bytes(b"x")
+
+    def point_out(m):
+        m["graphs"]["encoder"]["file"] = "../evil.onnx"
+        m["files"]["../evil.onnx"] = "0" * 64
+
+    _edit_manifest(pkg_copy, point_out)
+    with pytest.raises(PackageError, match="points outside the package"):
+        load_package(pkg_copy)
+    def absolute(m):
+        m["graphs"]["encoder"]["file"] = "encoder.onnx"
+        del m["files"]["../evil.onnx"]
+        m["files"]["/etc/passwd"] = "0" * 64
+
+    _edit_manifest(pkg_copy, absolute)
+    with pytest.raises(PackageError, match="not a relative path"):
+        load_package(pkg_copy)
+
+
+def test_resolution_mismatch_is_rejected(pkg_copy):
+    with pytest.raises(PackageError, match="package resolution is 112x196, but 280x504 was requested"):
+        load_package(pkg_copy, resolution=(280, 504))
+    _edit_manifest(pkg_copy, lambda m: m.update(resolution=[280, 504]))
+    with pytest.raises(PackageError, match="does not match config"):
+        load_package(pkg_copy)
+
+
+def test_missing_manifest_says_how_to_export(tmp_path):
+    with pytest.raises(PackageError, match="manifest.json missing; export one with"):
+        load_package(tmp_path)
+
+
+def test_fp16_package_verifies_within_stated_tolerance(tmp_path):
+    from abot_export.config import get_config
+    from abot_export.model import build_model
+    from abot_export.onnx_export import TOLERANCE, export_package
+
+    model = build_model(get_config("tiny"), seed=7, init="unit")
+    export_package(model, tmp_path / "fp16", "fp16", source={"kind": "random-init", "seed": 7, "init": "unit"})
+    report = verify_package(tmp_path / "fp16", frames=24)
+    assert report["ok"], report
+    assert report["tolerance"] == TOLERANCE["fp16"]
+    # fp16 is genuinely lower precision than fp32 (the conversion happened)
+    assert report["max_abs_error"]["pose"] > 1e-5
+    assert np.isfinite(list(report["max_abs_error"].values())).all()
+
+
+@pytest.mark.slow
+def test_export_large_random_init(tmp_path):
+    """~1B parameters on this 2-core machine (minutes, ~10 GB RAM)."""
+    from abot_export.config import get_config
+    from abot_export.model import build_model
+    from abot_export.onnx_export import export_package
+
+    model = build_model(get_config("large"), seed=0, init="unit")
+    m = export_package(model, tmp_path / "large", "fp32", source={"kind": "random-init", "seed": 0, "init": "unit"})
+    assert any(g["external_data"] for g in m["graphs"].values())
+    pkg = load_package(tmp_path / "large")
+    assert pkg.height == 280 and pkg.width == 504

@@ -1,0 +1,137 @@
+import numpy as np
+import pytest
+
+from abot_edge import InputError, KVRing, ProviderError, StreamingReconstructor
+from abot_edge.runtime import RuntimeConfig, resolve_providers
+
+
+@pytest.fixture
+def rec(tiny_package):
+    with StreamingReconstructor(tiny_package) as r:
+        yield r
+
+
+def test_first_frame_identity_then_poses(rec, frames):
+    r0 = rec.step(frames[0], timestamp=0.0)
+    assert r0.index == 0 and r0.T_prev_cur is None and r0.dw is None
+    np.testing.assert_array_equal(r0.T_world_cam, np.eye(4))
+    assert r0.points_cam.shape == (112, 196, 3) and r0.conf.shape == (112, 196)
+    assert ((r0.conf > 0) & (r0.conf < 1)).all()
+    r1 = rec.step(frames[1], timestamp=0.1)
+    assert r1.T_prev_cur.shape == (4, 4) and r1.dw.shape == (3,)
+    np.testing.assert_allclose(r1.T_world_cam, r1.T_prev_cur, atol=1e-12)
+    R = r1.T_world_cam[:3, :3]
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(r1.points_world, r1.points_cam @ R.T.astype(np.float32)
+                               + r1.T_world_cam[:3, 3].astype(np.float32), atol=1e-4)
+
+
+def test_ring_cache_is_fixed_and_holds_k_minus_1(rec, frames):
+    K = rec.K
+    buf_ptr = rec.ring.buf.ctypes.data
+    for i in range(3 * K):
+        rec.step(frames[i % len(frames)])
+        # K slots: the K-1 frames the next step attends to, plus the one it evicts
+        assert rec.ring.n_valid() == min(i + 1, K)
+        assert rec.ring.slot == (i + 1) % K
+    assert rec.ring.buf.ctypes.data == buf_ptr  # never reallocated
+    assert np.isfinite(rec.ring.buf).all()
+
+
+def test_reset_reproduces_the_stream(rec, frames):
+    a = [rec.step(f).T_world_cam for f in frames[:15]]
+    rec.reset()
+    b = [rec.step(f).T_world_cam for f in frames[:15]]
+    np.testing.assert_array_equal(np.stack(a), np.stack(b))
+
+
+def test_pose_only_matches_full_poses(tiny_package, frames):
+    with StreamingReconstructor(tiny_package) as full, StreamingReconstructor(tiny_package, pose_only=True) as po:
+        for f in frames[:14]:
+            a, b = full.step(f), po.step(f)
+            np.testing.assert_array_equal(a.T_world_cam, b.T_world_cam)
+            assert b.points_cam is None and b.conf is None
+
+
+def test_dense_every(tiny_package, frames):
+    with StreamingReconstructor(tiny_package, dense_every=3) as r:
+        got = [r.step(f).points_cam is not None for f in frames[:7]]
+    assert got == [True, False, False, True, False, False, True]
+
+
+@pytest.mark.parametrize(
+    "bad, match",
+    [
+        (None, "None"),
+        (np.zeros((0, 0, 3), np.uint8), "empty"),
+        (np.zeros((20, 30, 5), np.uint8), "shape"),
+        (np.zeros((20, 30, 3), np.int32), "dtype"),
+        (np.full((20, 30, 3), np.nan, np.float32), "NaN"),
+        (np.full((20, 30, 3), 7.0, np.float32), r"\[0, 1\]"),
+    ],
+)
+def test_bad_frames_raise_and_leave_stream_intact(rec, frames, bad, match):
+    rec.step(frames[0])
+    before = rec.ring.buf.copy(), rec.index
+    with pytest.raises(InputError, match=match):
+        rec.step(bad)
+    np.testing.assert_array_equal(rec.ring.buf, before[0])
+    assert rec.index == before[1] and rec.stats["skipped"] == 1
+    rec.step(frames[1])  # the stream goes on
+
+
+def test_timestamps_backwards_are_dropped(rec, frames):
+    rec.step(frames[0], timestamp=1.0)
+    with pytest.raises(InputError, match="not after the previous"):
+        rec.step(frames[1], timestamp=0.5)
+    with pytest.raises(InputError, match="not finite"):
+        rec.step(frames[1], timestamp=float("nan"))
+    assert rec.step(frames[1], timestamp=1.1).index == 1
+
+
+def test_odd_sizes_gray_bgr_and_size_change_mid_stream(tiny_package, frames):
+    with StreamingReconstructor(tiny_package, color="bgr") as r:
+        r.step(frames[0][..., ::-1])
+        x_bgr = r._image.copy()
+    with StreamingReconstructor(tiny_package) as r:
+        r.step(frames[0])
+        np.testing.assert_allclose(r._image, x_bgr, atol=1e-6)
+        r.step(frames[1][:97, :131])  # odd size: resize + pad
+        r.step(frames[2][..., 0])  # grayscale HxW
+        r.step(np.ascontiguousarray(frames[3][:, :, :1]))  # HxWx1
+        r.step(frames[4].astype(np.float32) / 255)  # float in [0, 1]
+        assert r.stats["size_changes"] == 2 and r.stats["frames"] == 5
+
+
+def test_paper_style_fit_crop_and_pad(rec):
+    tall = np.zeros((400, 196, 3), np.uint8)
+    tall[:100] = 255  # cropped away by the centre crop
+    assert rec.prepare(tall).max() == 0.0
+    wide = np.full((50, 392, 3), 100, np.uint8)  # 25 px high at width 196 -> padded with its mean
+    out = rec.prepare(wide)
+    assert out.shape == (112, 196, 3) and np.allclose(out, 100 / 255, atol=1e-4)
+
+
+def test_missing_provider_says_what_to_install(tiny_package):
+    with pytest.raises(ProviderError, match="onnxruntime-gpu|lacks"):
+        resolve_providers(RuntimeConfig(provider="cuda"))
+    with pytest.raises(ProviderError, match="unknown provider"):
+        resolve_providers(RuntimeConfig(provider="tpu"))
+    assert resolve_providers(RuntimeConfig(provider="migraphx", fallback_to_cpu=True)) == ["CPUExecutionProvider"]
+    with StreamingReconstructor(tiny_package, provider="cuda", fallback_to_cpu=True) as r:
+        assert r.step(np.zeros((50, 50, 3), np.uint8)).index == 0
+
+
+def test_kvring_slot_rotation():
+    ring = KVRing([4, 1, 2, 1, 3, 2])
+    seen = []
+    for n in range(9):
+        s = ring.begin()
+        assert ring.valid[s] == 0
+        seen.append(s)
+        ring.commit()
+        assert ring.n_valid() == min(n + 1, 4)
+    # begin() is what evicts: after it, at most K-1 slots are visible to the graph
+    ring.begin()
+    assert ring.n_valid() == 3
+    assert seen == [0, 1, 2, 3, 0, 1, 2, 3, 0]

@@ -1,0 +1,56 @@
+import numpy as np
+
+from abot_edge.se3 import (
+    PoseChain, inv_T, make_T, quat_xyzw_to_rot, reorthonormalize, rot_to_quat_xyzw, so3_exp, so3_log,
+    svd_orthogonalize,
+)
+
+
+def _rand_T(rng):
+    return make_T(so3_exp(rng.normal(size=3)), rng.normal(size=3))
+
+
+def test_inverse_and_exp_log(rng):
+    for _ in range(20):
+        T = _rand_T(rng)
+        np.testing.assert_allclose(inv_T(T) @ T, np.eye(4), atol=1e-12)
+        w = rng.normal(size=3)
+        w *= min(1.0, 3.0 / np.linalg.norm(w))
+        np.testing.assert_allclose(so3_log(so3_exp(w)), w, atol=1e-9)
+    w = np.array([0.0, 0.0, np.pi - 1e-6])
+    np.testing.assert_allclose(so3_exp(so3_log(so3_exp(w))), so3_exp(w), atol=1e-6)
+
+
+def test_quaternion_round_trip_tum_order(rng):
+    for _ in range(20):
+        R = so3_exp(rng.normal(size=3))
+        q = rot_to_quat_xyzw(R)
+        assert q[3] >= 0 and abs(np.linalg.norm(q) - 1) < 1e-12
+        np.testing.assert_allclose(quat_xyzw_to_rot(q), R, atol=1e-12)
+    np.testing.assert_allclose(rot_to_quat_xyzw(so3_exp([0, 0, np.pi / 2])), [0, 0, np.sqrt(0.5), np.sqrt(0.5)])
+
+
+def test_svd_orthogonalize_is_nearest_rotation(rng):
+    R = so3_exp(rng.normal(size=3))
+    np.testing.assert_allclose(svd_orthogonalize((R * 2.5).reshape(9)), R, atol=1e-12)
+    reflected = -R  # det -1 input still yields a rotation
+    out = svd_orthogonalize(reflected.reshape(9))
+    assert abs(np.linalg.det(out) - 1) < 1e-12
+
+
+def test_chain_composes_and_stays_on_so3(rng):
+    steps = [_rand_T(rng) * 1.0 for _ in range(5)]
+    chain = PoseChain()
+    expect = np.eye(4)
+    for T in steps:
+        expect = expect @ T
+        got = chain.push(T)
+    np.testing.assert_allclose(got, expect, atol=1e-10)
+    # a slightly non-orthonormal step for 100k frames does not drift off SO(3)
+    bad = make_T(so3_exp([0.01, 0.02, 0.0]) * (1 + 1e-7), [0, 0, 0.1])
+    chain.reset()
+    for _ in range(100_000):
+        T = chain.push(bad)
+    R = T[:3, :3]
+    assert np.abs(R @ R.T - np.eye(3)).max() < 1e-12
+    np.testing.assert_allclose(reorthonormalize(R), R, atol=1e-12)
