@@ -9,7 +9,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-
 from abot_edge.errors import SourceError
 
 from .base import Frame, FrameSource
@@ -31,8 +30,9 @@ class FolderSource(FrameSource):
         self.folder = Path(folder)
         if not self.folder.is_dir():
             raise SourceError(f"{str(self.folder)!r} is not a folder of images")
-        self.files = sorted((p for p in self.folder.iterdir() if p.suffix.lower() in IMAGE_EXT),
-                            key=lambda p: natural_key(p.name))
+        self.files = sorted(
+            (p for p in self.folder.iterdir() if p.suffix.lower() in IMAGE_EXT), key=lambda p: natural_key(p.name)
+        )
         if not self.files:
             raise SourceError(f"{str(self.folder)!r} holds no images ({sorted(IMAGE_EXT)})")
         self.fps = fps
@@ -146,7 +146,9 @@ def open_source(spec: str) -> FrameSource:
     if re.match(r"^(rtsp|rtmp|http|https)://", spec):
         return OpenCVSource(spec, live=True)
     if spec in ("oak",) or spec.startswith(("oak:", "sim")):
-        raise SourceError(f"source {spec!r} is not implemented in this version (see issue 6); use a file, folder or webcam:N")
+        raise SourceError(
+            f"source {spec!r} is not implemented in this version (see issue 6); use a file, folder or webcam:N"
+        )
     p = Path(spec)
     if p.is_dir():
         return FolderSource(p)

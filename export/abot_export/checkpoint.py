@@ -75,7 +75,9 @@ def load_checkpoint(path: str | Path, device: str = "cpu") -> tuple[ABotRecon, d
             "for a Pi3 checkpoint use --init-pi3 / load_pi3()"
         )
     if meta.get("format_version") != FORMAT_VERSION:
-        raise CheckpointError(f"{str(path)!r}: format_version={meta.get('format_version')!r}, expected {FORMAT_VERSION}")
+        raise CheckpointError(
+            f"{str(path)!r}: format_version={meta.get('format_version')!r}, expected {FORMAT_VERSION}"
+        )
     cfg = ModelConfig.from_dict(json.loads(meta["config"]))
     model = build_model(cfg, device=device)
     state = load_file(str(path), device=device)
@@ -161,8 +163,11 @@ class LoadReport:
         d = asdict(self)
         fresh_modules = sorted({k.split(".")[0] for k in self.fresh})
         d.update(
-            n_loaded=len(self.loaded), n_fresh=len(self.fresh), fresh_modules=fresh_modules,
-            n_shape_mismatch=len(self.shape_mismatch), n_unexpected=len(self.unexpected),
+            n_loaded=len(self.loaded),
+            n_fresh=len(self.fresh),
+            fresh_modules=fresh_modules,
+            n_shape_mismatch=len(self.shape_mismatch),
+            n_unexpected=len(self.unexpected),
         )
         return d
 
@@ -203,7 +208,11 @@ def load_pi3(model: ABotRecon, path: str | Path) -> LoadReport:
                 report.loaded.append(k)
     report.fresh = [k for k in own if k not in state]
     log.info(
-        "pi3 %s: loaded %d, fresh %d, mismatched %d, unexpected %d", path, len(report.loaded),
-        len(report.fresh), len(report.shape_mismatch), len(report.unexpected),
+        "pi3 %s: loaded %d, fresh %d, mismatched %d, unexpected %d",
+        path,
+        len(report.loaded),
+        len(report.fresh),
+        len(report.shape_mismatch),
+        len(report.unexpected),
     )
     return report

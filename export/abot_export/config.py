@@ -53,9 +53,7 @@ class ModelConfig:
 
     def __post_init__(self) -> None:
         if self.img_h % self.patch or self.img_w % self.patch:
-            raise ValueError(
-                f"{self.img_h=} and {self.img_w=} must be multiples of {self.patch=}"
-            )
+            raise ValueError(f"{self.img_h=} and {self.img_w=} must be multiples of {self.patch=}")
         for dim, heads, what in (
             (self.enc_dim, self.enc_heads, "enc"),
             (self.dec_dim, self.dec_heads, "dec"),
@@ -152,23 +150,64 @@ PRESETS: dict[str, ModelConfig] = {
     "tiny": ModelConfig(),
     # ~12M params; the laptop-CPU size class.
     "small": ModelConfig(
-        name="small", img_h=126, img_w=224, enc_dim=192, enc_depth=6, enc_heads=3,
-        dec_dim=192, dec_depth=8, dec_heads=3, head_dim=192, head_depth=2, head_heads=3,
-        camera_dim=128, pose_hidden=384, refiner_dim=64, refiner_heads=2,
+        name="small",
+        img_h=126,
+        img_w=224,
+        enc_dim=192,
+        enc_depth=6,
+        enc_heads=3,
+        dec_dim=192,
+        dec_depth=8,
+        dec_heads=3,
+        head_dim=192,
+        head_depth=2,
+        head_heads=3,
+        camera_dim=128,
+        pose_hidden=384,
+        refiner_dim=64,
+        refiner_heads=2,
     ),
     # ~190M params; DINOv2 ViT-B/14-like.
     "base": ModelConfig(
-        name="base", img_h=280, img_w=504, enc_dim=768, enc_depth=12, enc_heads=12,
-        dec_dim=768, dec_depth=24, dec_heads=12, head_dim=768, head_depth=3, head_heads=12,
-        camera_dim=384, pose_hidden=2048, refiner_dim=192, refiner_heads=4,
+        name="base",
+        img_h=280,
+        img_w=504,
+        enc_dim=768,
+        enc_depth=12,
+        enc_heads=12,
+        dec_dim=768,
+        dec_depth=24,
+        dec_heads=12,
+        head_dim=768,
+        head_depth=3,
+        head_heads=12,
+        camera_dim=384,
+        pose_hidden=2048,
+        refiner_dim=192,
+        refiner_heads=4,
     ),
     # The paper: ViT-L/14 with 4 registers, 36-block 1024-d decoder, 16 heads,
     # Pi3 heads. ~996M without the refiner, refiner ~4.75M.
     "large": ModelConfig(
-        name="large", img_h=280, img_w=504, enc_dim=1024, enc_depth=24, enc_heads=16,
-        dec_dim=1024, dec_depth=36, dec_heads=16, n_register=5, n_camera=4, window=12,
-        head_dim=1024, head_depth=5, head_heads=16, camera_dim=512, pose_hidden=5120,
-        refiner_dim=232, refiner_heads=4,
+        name="large",
+        img_h=280,
+        img_w=504,
+        enc_dim=1024,
+        enc_depth=24,
+        enc_heads=16,
+        dec_dim=1024,
+        dec_depth=36,
+        dec_heads=16,
+        n_register=5,
+        n_camera=4,
+        window=12,
+        head_dim=1024,
+        head_depth=5,
+        head_heads=16,
+        camera_dim=512,
+        pose_hidden=5120,
+        refiner_dim=232,
+        refiner_heads=4,
     ),
 }
 

@@ -493,7 +493,9 @@ class ABotRecon(nn.Module):
             out.update(rot_init=rot_init, rot=rot, trans=t, dw=dw, T_prev_cur=make_T(rot, t))
         new_kv = []
         for (ck, cv), (k, v) in zip(cache, kv_new, strict=True):
-            new_kv.append((torch.cat([ck, k[:, None]], 1)[:, -(K - 1) :], torch.cat([cv, v[:, None]], 1)[:, -(K - 1) :]))
+            new_kv.append(
+                (torch.cat([ck, k[:, None]], 1)[:, -(K - 1) :], torch.cat([cv, v[:, None]], 1)[:, -(K - 1) :])
+            )
         new_state = StreamState(kv=new_kv, z_prev=z, g_prev=g, f_hist=f_hist, n_frames=state.n_frames + 1)
         return out, new_state
 

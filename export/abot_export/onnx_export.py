@@ -49,8 +49,14 @@ def _save(model_proto, path: Path) -> None:
     for f in path.parent.glob(path.name + ".data"):
         f.unlink()
     if big:
-        onnx.save_model(model_proto, str(path), save_as_external_data=True, all_tensors_to_one_file=True,
-                        location=path.name + ".data", size_threshold=1024)
+        onnx.save_model(
+            model_proto,
+            str(path),
+            save_as_external_data=True,
+            all_tensors_to_one_file=True,
+            location=path.name + ".data",
+            size_threshold=1024,
+        )
     else:
         onnx.save_model(model_proto, str(path))
 
@@ -64,7 +70,6 @@ def export_package(
 ) -> dict:
     """Export ``model`` as a package in ``out_dir``; returns the manifest."""
     import onnx
-
     from abot_edge.package import sha256_file
 
     if precision not in PRECISIONS:
@@ -85,8 +90,14 @@ def export_package(
         path = tmp / f"{name}.onnx"
         with torch.no_grad():
             prog = torch.onnx.export(
-                wrapper, example_inputs(cfg, name), dynamo=True, opset_version=OPSET, optimize=True,
-                input_names=list(spec["inputs"]), output_names=list(spec["outputs"]), verbose=False,
+                wrapper,
+                example_inputs(cfg, name),
+                dynamo=True,
+                opset_version=OPSET,
+                optimize=True,
+                input_names=list(spec["inputs"]),
+                output_names=list(spec["outputs"]),
+                verbose=False,
             )
         proto = prog.model_proto
         del prog

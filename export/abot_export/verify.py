@@ -42,8 +42,9 @@ def synthetic_frames(n: int, H: int, W: int, seed: int = 0) -> np.ndarray:
     return out
 
 
-def verify_package(model_dir, frames: int = 36, checkpoint: str | None = None, provider: str = "cpu",
-                   seed: int = 0) -> dict:
+def verify_package(
+    model_dir, frames: int = 36, checkpoint: str | None = None, provider: str = "cpu", seed: int = 0
+) -> dict:
     from abot_edge import StreamingReconstructor
 
     rec = StreamingReconstructor(model_dir, provider=provider)
@@ -83,7 +84,13 @@ def verify_package(model_dir, frames: int = 36, checkpoint: str | None = None, p
         "trajectory": err["trajectory"] <= tol["trajectory"],
     }
     return {
-        "model_dir": str(model_dir), "frames": frames, "precision": pkg.precision, "window": pkg.window,
-        "max_abs_error": err, "tolerance": tol, "checks": checks, "ok": all(checks.values()),
+        "model_dir": str(model_dir),
+        "frames": frames,
+        "precision": pkg.precision,
+        "window": pkg.window,
+        "max_abs_error": err,
+        "tolerance": tol,
+        "checks": checks,
+        "ok": all(checks.values()),
         "latency_ms": rec.graph_latency_ms(),
     }

@@ -7,6 +7,16 @@ from .se3 import PoseChain
 
 __version__ = "0.1.0"
 __all__ = [
-    "AbotEdgeError", "InputError", "PackageError", "ProviderError", "SourceError", "ModelPackage", "load_package",
-    "FrameResult", "KVRing", "StreamingReconstructor", "PoseChain", "__version__",
+    "AbotEdgeError",
+    "InputError",
+    "PackageError",
+    "ProviderError",
+    "SourceError",
+    "ModelPackage",
+    "load_package",
+    "FrameResult",
+    "KVRing",
+    "StreamingReconstructor",
+    "PoseChain",
+    "__version__",
 ]

@@ -20,7 +20,9 @@ def _need_export():
         import abot_export  # noqa: F401
         import torch  # noqa: F401
     except ImportError as e:
-        raise AbotEdgeError(f"this command needs the export extra ({e.name} missing): pip install 'abot-edge[export]'") from None
+        raise AbotEdgeError(
+            f"this command needs the export extra ({e.name} missing): pip install 'abot-edge[export]'"
+        ) from None
 
 
 def _peak_rss_mb() -> float:
@@ -77,9 +79,15 @@ def run_stream(args) -> dict:
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    rec = StreamingReconstructor(args.model, provider=args.provider, pose_only=args.pose_only,
-                                 dense_every=args.dense_every, fallback_to_cpu=args.fallback_cpu,
-                                 threads=args.threads, keep_image=not args.pose_only)
+    rec = StreamingReconstructor(
+        args.model,
+        provider=args.provider,
+        pose_only=args.pose_only,
+        dense_every=args.dense_every,
+        fallback_to_cpu=args.fallback_cpu,
+        threads=args.threads,
+        keep_image=not args.pose_only,
+    )
     vmap = None if args.pose_only else VoxelMap(voxel_size=args.voxel, conf_threshold=args.conf)
     traj = TrajectoryWriter(out / "trajectory_tum.txt", out / "trajectory_kitti.txt")
     source = open_source(args.source)
@@ -174,12 +182,24 @@ def cmd_export(args) -> int:
     if not args.checkpoint:
         model = build_model(cfg, seed=args.seed, init="unit")
     t0 = time.perf_counter()
-    manifest = export_package(model, args.out, args.precision, source,
-                              progress=lambda g, s: print(f"  {g}: {s:.1f}s", file=sys.stderr))
+    manifest = export_package(
+        model, args.out, args.precision, source, progress=lambda g, s: print(f"  {g}: {s:.1f}s", file=sys.stderr)
+    )
     sizes = {f: (Path(args.out) / f).stat().st_size for f in manifest["files"]}
-    print(json.dumps({"out": args.out, "config": cfg.name, "precision": args.precision,
-                      "seconds": round(time.perf_counter() - t0, 1), "peak_rss_mb": _peak_rss_mb(),
-                      "file_bytes": sizes, "params": manifest["params"]["total"]}, indent=2))
+    print(
+        json.dumps(
+            {
+                "out": args.out,
+                "config": cfg.name,
+                "precision": args.precision,
+                "seconds": round(time.perf_counter() - t0, 1),
+                "peak_rss_mb": _peak_rss_mb(),
+                "file_bytes": sizes,
+                "params": manifest["params"]["total"],
+            },
+            indent=2,
+        )
+    )
     return 0
 
 
@@ -209,8 +229,18 @@ def cmd_demo(args) -> int:
     model_dir = out / "model_tiny_random"
     if not (model_dir / "manifest.json").is_file():
         print(f"[1/3] exporting the tiny model (random weights, seed 0) to {model_dir}", file=sys.stderr)
-        cmd_export(argparse.Namespace(checkpoint=None, random_init=True, config="tiny", seed=0, height=None,
-                                      width=None, precision="fp32", out=str(model_dir)))
+        cmd_export(
+            argparse.Namespace(
+                checkpoint=None,
+                random_init=True,
+                config="tiny",
+                seed=0,
+                height=None,
+                width=None,
+                precision="fp32",
+                out=str(model_dir),
+            )
+        )
     print("[2/3] verifying the ONNX package against the PyTorch reference", file=sys.stderr)
     _need_export()
     from abot_export.verify import synthetic_frames, verify_package
@@ -228,13 +258,28 @@ def cmd_demo(args) -> int:
             cv2.imwrite(str(src_dir / f"{i:05d}.png"), f[..., ::-1])
         source = str(src_dir)
     print(f"[3/3] streaming {source} through the SDK", file=sys.stderr)
-    ns = argparse.Namespace(source=source, model=str(model_dir), out=str(out / "run"), provider="cpu",
-                            pose_only=False, dense_every=1, fallback_cpu=False, threads=None, voxel=0.05, conf=0.1,
-                            max_frames=args.max_frames, stride=1, npz=False)
+    ns = argparse.Namespace(
+        source=source,
+        model=str(model_dir),
+        out=str(out / "run"),
+        provider="cpu",
+        pose_only=False,
+        dense_every=1,
+        fallback_cpu=False,
+        threads=None,
+        voxel=0.05,
+        conf=0.1,
+        max_frames=args.max_frames,
+        stride=1,
+        npz=False,
+    )
     summary = run_stream(ns)
     print(json.dumps(summary, indent=2))
-    print("NOTE: the model has random weights (no trained default model ships yet): poses and points are "
-          "not meaningful; the run shows the pipeline export -> verify -> stream works end to end.", file=sys.stderr)
+    print(
+        "NOTE: the model has random weights (no trained default model ships yet): poses and points are "
+        "not meaningful; the run shows the pipeline export -> verify -> stream works end to end.",
+        file=sys.stderr,
+    )
     return 0 if report["ok"] and summary["status"] == "completed" else 1
 
 
@@ -291,8 +336,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
-                        format="%(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s"
+    )
     try:
         return args.fn(args)
     except AbotEdgeError as e:

@@ -9,8 +9,9 @@ import numpy as np
 class VoxelMap:
     """Running mean position and colour per occupied voxel."""
 
-    def __init__(self, voxel_size: float = 0.05, conf_threshold: float = 0.1, max_points_per_frame: int = 20000,
-                 seed: int = 0):
+    def __init__(
+        self, voxel_size: float = 0.05, conf_threshold: float = 0.1, max_points_per_frame: int = 20000, seed: int = 0
+    ):
         if voxel_size <= 0:
             raise ValueError(f"{voxel_size=} must be > 0")
         self.voxel_size = float(voxel_size)

@@ -82,15 +82,21 @@ class ModelPackage:
         return self.manifest.get("tolerance", {})
 
 
-def load_package(model_dir: str | Path, verify_checksums: bool = True, resolution: tuple[int, int] | None = None) -> ModelPackage:
+def load_package(
+    model_dir: str | Path, verify_checksums: bool = True, resolution: tuple[int, int] | None = None
+) -> ModelPackage:
     """Read and validate a package. Raises ``PackageError`` saying which file
     is wrong and what was expected."""
     root = Path(model_dir)
     mpath = root / "manifest.json"
     if not root.is_dir():
-        raise PackageError(f"model_dir={str(root)!r} is not a directory; export one with `abot-edge export ... --out DIR`")
+        raise PackageError(
+            f"model_dir={str(root)!r} is not a directory; export one with `abot-edge export ... --out DIR`"
+        )
     if not mpath.is_file():
-        raise PackageError(f"model_dir={str(root)!r}: manifest.json missing; export one with `abot-edge export ... --out DIR`")
+        raise PackageError(
+            f"model_dir={str(root)!r}: manifest.json missing; export one with `abot-edge export ... --out DIR`"
+        )
     try:
         manifest = json.loads(mpath.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
@@ -111,7 +117,9 @@ def load_package(model_dir: str | Path, verify_checksums: bool = True, resolutio
     res = manifest["resolution"]
     cfg = manifest["config"]
     if [cfg.get("img_h"), cfg.get("img_w")] != list(res):
-        raise PackageError(f"{str(mpath)!r}: resolution {res} does not match config {cfg.get('img_h')}x{cfg.get('img_w')}")
+        raise PackageError(
+            f"{str(mpath)!r}: resolution {res} does not match config {cfg.get('img_h')}x{cfg.get('img_w')}"
+        )
     if resolution is not None and tuple(resolution) != tuple(res):
         raise PackageError(
             f"{str(root)!r}: package resolution is {res[0]}x{res[1]}, but {resolution[0]}x{resolution[1]} was "
@@ -140,7 +148,8 @@ def load_package(model_dir: str | Path, verify_checksums: bool = True, resolutio
             if f not in files:
                 raise PackageError(f"{str(mpath)!r}: graph {gname!r} file {f!r} has no checksum in 'files'")
         graphs[gname] = GraphSpec(
-            name=gname, path=safe_member(root, g["file"]),
+            name=gname,
+            path=safe_member(root, g["file"]),
             inputs={k: list(v["shape"]) for k, v in g["inputs"].items()},
             outputs={k: list(v["shape"]) for k, v in g["outputs"].items()},
             flops=int(g.get("flops", 0)),

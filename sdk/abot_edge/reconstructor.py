@@ -213,8 +213,12 @@ class StreamingReconstructor:
 
     def graph_latency_ms(self) -> dict[str, float]:
         out = {}
-        for name, b in (("encoder", self._enc), ("decoder_step", self._dec), ("dense_head", self._dense),
-                        ("refiner", self._ref)):
+        for name, b in (
+            ("encoder", self._enc),
+            ("decoder_step", self._dec),
+            ("dense_head", self._dense),
+            ("refiner", self._ref),
+        ):
             if b is not None and b.calls:
                 out[name] = b.ms_total / b.calls
         return out
@@ -256,8 +260,14 @@ class StreamingReconstructor:
         slot = self.ring.begin()
         self._dec.bind(
             {"patch_tokens": self._tokens, "kv_cache": self.ring.buf, "kv_valid": self.ring.valid, "z_prev": z_prev},
-            {"kv_new": self.ring.buf[slot], "hidden": cur, "z": z_cur, "q": self._q, "rot9": self._rot9,
-             "trans": self._trans},
+            {
+                "kv_new": self.ring.buf[slot],
+                "hidden": cur,
+                "z": z_cur,
+                "q": self._q,
+                "rot9": self._rot9,
+                "trans": self._trans,
+            },
         )
         lat["decoder_step"] = self._dec.run()
         self.ring.commit()
@@ -267,7 +277,13 @@ class StreamingReconstructor:
             R = svd_orthogonalize(self._rot9[0].astype(np.float64))
             if self._ref is not None:
                 self._ref.bind(
-                    {"q": self._q, "hidden_prev": prev, "hidden": cur, "f_hist": self._f_hist, "f_valid": self._f_valid},
+                    {
+                        "q": self._q,
+                        "hidden_prev": prev,
+                        "hidden": cur,
+                        "f_hist": self._f_hist,
+                        "f_valid": self._f_valid,
+                    },
                     {"dw": self._dw, "f": self._f},
                 )
                 lat["refiner"] = self._ref.run()
@@ -282,8 +298,9 @@ class StreamingReconstructor:
         else:
             T_world_cam = self.chain.T_world_cur.copy()
 
-        res = FrameResult(index=n, timestamp=timestamp, T_world_cam=T_world_cam, T_prev_cur=T_prev_cur, dw=dw,
-                          latency_ms=lat)
+        res = FrameResult(
+            index=n, timestamp=timestamp, T_world_cam=T_world_cam, T_prev_cur=T_prev_cur, dw=dw, latency_ms=lat
+        )
         if self._dense is not None and n % self.dense_every == 0:
             self._dense.bind({"hidden": cur}, self._dense_out)
             lat["dense_head"] = self._dense.run()

@@ -90,8 +90,11 @@ def write_frame_npz(out_dir: str | Path, result) -> Path:
     """One ``.npz`` per frame (index, timestamp, poses, dense outputs when present)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    data = {"index": np.int64(result.index), "T_world_cam": result.T_world_cam,
-            "timestamp": np.float64(np.nan if result.timestamp is None else result.timestamp)}
+    data = {
+        "index": np.int64(result.index),
+        "T_world_cam": result.T_world_cam,
+        "timestamp": np.float64(np.nan if result.timestamp is None else result.timestamp),
+    }
     for k in ("T_prev_cur", "dw", "points_cam", "conf"):
         v = getattr(result, k)
         if v is not None:

@@ -2,7 +2,6 @@ import json
 
 import pytest
 import torch
-
 from abot_export.checkpoint import load_checkpoint, load_pi3, pi3_key_shapes, save_checkpoint
 from abot_export.config import PRESETS, ModelConfig, get_config
 from abot_export.geometry import so3_exp, so3_log, svd_orthogonalize
@@ -108,9 +107,14 @@ def test_documented_output_shapes(tiny):
     with torch.no_grad():
         out = tiny.forward_sequence(torch.rand(B, S, 3, H, W))
     expect = {
-        "points": (B, S, H, W, 3), "conf": (B, S, H, W), "z": (B, S, cfg.camera_dim),
-        "rot_init": (B, S - 1, 3, 3), "trans": (B, S - 1, 3), "dw": (B, S - 1, 3),
-        "rot": (B, S - 1, 3, 3), "T_prev_cur": (B, S - 1, 4, 4),
+        "points": (B, S, H, W, 3),
+        "conf": (B, S, H, W),
+        "z": (B, S, cfg.camera_dim),
+        "rot_init": (B, S - 1, 3, 3),
+        "trans": (B, S - 1, 3),
+        "dw": (B, S - 1, 3),
+        "rot": (B, S - 1, 3, 3),
+        "T_prev_cur": (B, S - 1, 4, 4),
     }
     assert {k: tuple(v.shape) for k, v in out.items()} == expect
     eye = torch.eye(3).expand(B, S - 1, 3, 3)

@@ -3,7 +3,6 @@ import shutil
 
 import numpy as np
 import pytest
-
 from abot_edge import PackageError, load_package
 from abot_export.verify import verify_package
 
@@ -46,7 +45,9 @@ def test_corrupted_graph_is_rejected(pkg_copy):
     data = bytearray(f.read_bytes())
     data[len(data) // 2] ^= 0xFF
     f.write_bytes(bytes(data))
-    with pytest.raises(PackageError, match=r"checksum mismatch for 'decoder_step.onnx': expected sha256 [0-9a-f]{64}, found"):
+    with pytest.raises(
+        PackageError, match=r"checksum mismatch for 'decoder_step.onnx': expected sha256 [0-9a-f]{64}, found"
+    ):
         load_package(pkg_copy)
 
 
@@ -72,6 +73,7 @@ def test_path_outside_package_is_rejected(pkg_copy, tmp_path):
     _edit_manifest(pkg_copy, point_out)
     with pytest.raises(PackageError, match="points outside the package"):
         load_package(pkg_copy)
+
     def absolute(m):
         m["graphs"]["encoder"]["file"] = "encoder.onnx"
         del m["files"]["../evil.onnx"]

@@ -1,6 +1,5 @@
 import numpy as np
 import pytest
-
 from abot_edge import InputError, KVRing, ProviderError, StreamingReconstructor
 from abot_edge.runtime import RuntimeConfig, resolve_providers
 
@@ -22,8 +21,9 @@ def test_first_frame_identity_then_poses(rec, frames):
     np.testing.assert_allclose(r1.T_world_cam, r1.T_prev_cur, atol=1e-12)
     R = r1.T_world_cam[:3, :3]
     np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
-    np.testing.assert_allclose(r1.points_world, r1.points_cam @ R.T.astype(np.float32)
-                               + r1.T_world_cam[:3, 3].astype(np.float32), atol=1e-4)
+    np.testing.assert_allclose(
+        r1.points_world, r1.points_cam @ R.T.astype(np.float32) + r1.T_world_cam[:3, 3].astype(np.float32), atol=1e-4
+    )
 
 
 def test_ring_cache_is_fixed_and_holds_k_minus_1(rec, frames):

@@ -1,7 +1,13 @@
 import numpy as np
-
 from abot_edge.se3 import (
-    PoseChain, inv_T, make_T, quat_xyzw_to_rot, reorthonormalize, rot_to_quat_xyzw, so3_exp, so3_log,
+    PoseChain,
+    inv_T,
+    make_T,
+    quat_xyzw_to_rot,
+    reorthonormalize,
+    rot_to_quat_xyzw,
+    so3_exp,
+    so3_log,
     svd_orthogonalize,
 )
 

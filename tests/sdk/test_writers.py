@@ -1,0 +1,49 @@
+import numpy as np
+from abot_edge.mapping import VoxelMap
+from abot_edge.se3 import make_T, so3_exp
+from abot_edge.writers import TrajectoryWriter, read_tum, write_ply
+
+
+def test_tum_and_kitti_round_trip(tmp_path, rng):
+    poses = [make_T(so3_exp(rng.normal(size=3)), rng.normal(size=3)) for _ in range(10)]
+    with TrajectoryWriter(tmp_path / "t.txt", tmp_path / "k.txt") as w:
+        for i, T in enumerate(poses):
+            w.write(T, 100.0 + i / 30)
+    ts, got = read_tum(tmp_path / "t.txt")
+    np.testing.assert_allclose(ts, 100.0 + np.arange(10) / 30, atol=1e-9)
+    np.testing.assert_allclose(got, np.stack(poses), atol=1e-7)
+    k = np.loadtxt(tmp_path / "k.txt").reshape(-1, 3, 4)
+    np.testing.assert_allclose(k, np.stack(poses)[:, :3, :4], atol=1e-7)
+
+
+def test_lines_are_on_disk_before_close(tmp_path):
+    w = TrajectoryWriter(tmp_path / "t.txt")
+    w.write(np.eye(4), 1.0)
+    assert len((tmp_path / "t.txt").read_text().splitlines()) == 2  # header + flushed line
+    w.close()
+
+
+def test_ply_binary_header_and_payload(tmp_path, rng):
+    pts = rng.normal(size=(100, 3)).astype(np.float32)
+    cols = rng.random((100, 3)).astype(np.float32)
+    p = write_ply(tmp_path / "m.ply", pts, cols)
+    raw = p.read_bytes()
+    head, body = raw.split(b"end_header\n", 1)
+    assert b"element vertex 100" in head and b"property uchar red" in head
+    rec = np.frombuffer(body, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"), ("b", "u1")])
+    np.testing.assert_array_equal(np.stack([rec["x"], rec["y"], rec["z"]], 1), pts)
+
+
+def test_voxel_map_is_bounded_by_volume_not_frames(rng):
+    vm = VoxelMap(voxel_size=0.1, conf_threshold=0.5)
+    for _ in range(50):  # the same 1 m^3 seen 50 times
+        pts = rng.random((2000, 3)).astype(np.float32)
+        vm.insert(pts, np.ones(2000))
+    assert len(vm) <= 1000
+    first = len(vm)
+    vm.insert(rng.random((2000, 3)).astype(np.float32), np.ones(2000))
+    assert len(vm) <= 1000 and len(vm) >= first
+    n = vm.insert(rng.random((100, 3)).astype(np.float32) + 5, np.zeros(100))  # low confidence: dropped
+    assert n == 0
+    pts, _ = vm.points()
+    assert pts.min() >= 0 and pts.max() <= 1
