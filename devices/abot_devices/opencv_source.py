@@ -137,7 +137,7 @@ class OpenCVSource(FrameSource):
 
 
 def open_source(spec: str) -> FrameSource:
-    """``file.mp4`` | ``dir/`` | ``webcam:N`` | ``rtsp://...`` | ``http(s)://...``."""
+    """``file.mp4`` | ``dir/`` | ``webcam:N`` | ``rtsp://...`` | ``http(s)://...`` | ``sim[:SCENE[:TRAJ]]``."""
     if spec.startswith("webcam:"):
         try:
             return OpenCVSource(int(spec.split(":", 1)[1]), live=True)
@@ -145,9 +145,14 @@ def open_source(spec: str) -> FrameSource:
             raise SourceError(f"{spec=}: expected webcam:N with an integer N") from None
     if re.match(r"^(rtsp|rtmp|http|https)://", spec):
         return OpenCVSource(spec, live=True)
-    if spec in ("oak",) or spec.startswith(("oak:", "sim")):
+    if spec == "sim" or spec.startswith("sim:"):
+        from .sim import parse_sim_spec
+
+        return parse_sim_spec(spec)
+    if spec == "oak" or spec.startswith("oak:"):
         raise SourceError(
-            f"source {spec!r} is not implemented in this version (see issue 6); use a file, folder or webcam:N"
+            f"source {spec!r}: the OAK/DepthAI adapter is not implemented yet; use a file, folder, "
+            "webcam:N (an OAK camera also enumerates as a UVC webcam) or sim"
         )
     p = Path(spec)
     if p.is_dir():

@@ -30,27 +30,32 @@ TOLERANCE = {
     # tiny fp16 measured: pose 1.9e-3, points_rel 5.0e-3, conf 3.0e-3, dw 4.1e-4, trajectory 1.6e-2 (36 frames)
     "fp16": {"pose": 1e-2, "points_rel": 2e-2, "conf": 2e-2, "dw": 5e-3, "trajectory": 1e-1},
 }
-SIZE_EXTERNAL = 1 << 30  # graphs over 1 GiB of weights go to external data (protobuf limit 2 GiB)
+SIZE_EXTERNAL = 1 << 30  # models over 1 GiB of fp32 weights use external data (protobuf limit 2 GiB)
 
 
-def _convert_fp16(path: Path) -> None:
+def _convert_fp16(path: Path, external: bool) -> None:
     import onnx
     from onnxruntime.transformers.float16 import convert_float_to_float16
 
     m = onnx.load(str(path), load_external_data=True)
     m16 = convert_float_to_float16(m, keep_io_types=True, disable_shape_infer=True)
-    _save(m16, path)
+    del m
+    _remove(path)
+    _save_proto(m16, path, external)
 
 
-def _save(model_proto, path: Path) -> None:
+def _remove(path: Path) -> None:
+    for f in (path, path.with_name(path.name + ".data")):
+        if f.exists():
+            f.unlink()
+
+
+def _save_proto(proto, path: Path, external: bool) -> None:
     import onnx
 
-    big = model_proto.ByteSize() > SIZE_EXTERNAL if hasattr(model_proto, "ByteSize") else True
-    for f in path.parent.glob(path.name + ".data"):
-        f.unlink()
-    if big:
+    if external:  # protobuf cannot serialise a message over 2 GiB
         onnx.save_model(
-            model_proto,
+            proto,
             str(path),
             save_as_external_data=True,
             all_tensors_to_one_file=True,
@@ -58,7 +63,7 @@ def _save(model_proto, path: Path) -> None:
             size_threshold=1024,
         )
     else:
-        onnx.save_model(model_proto, str(path))
+        onnx.save_model(proto, str(path))
 
 
 def export_package(
@@ -84,6 +89,7 @@ def export_package(
     specs = graph_specs(cfg)
     flops = graph_flops(model)
     graphs, timings = {}, {}
+    external = sum(p.numel() for p in model.parameters()) * 4 > SIZE_EXTERNAL
     for name, spec in specs.items():
         t0 = time.perf_counter()
         wrapper = WRAPPERS[name](model).eval()
@@ -99,12 +105,11 @@ def export_package(
                 output_names=list(spec["outputs"]),
                 verbose=False,
             )
-        proto = prog.model_proto
+        _remove(path)
+        prog.save(str(path), external_data=external)
         del prog
-        _save(proto, path)
-        del proto
         if precision == "fp16":
-            _convert_fp16(path)
+            _convert_fp16(path, external)
         ext = [p.name for p in tmp.glob(f"{name}.onnx.data")]
         graphs[name] = {
             "file": path.name,

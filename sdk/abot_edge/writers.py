@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from .se3 import rot_to_quat_xyzw
+from .trajectory import read_tum  # noqa: F401 - re-exported for writers' users
 
 
 class TrajectoryWriter:
@@ -45,20 +46,6 @@ class TrajectoryWriter:
 
     def __exit__(self, *exc):
         self.close()
-
-
-def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """-> timestamps ``[N]``, poses ``[N, 4, 4]``."""
-    from .se3 import quat_xyzw_to_rot
-
-    rows = [ln.split() for ln in Path(path).read_text().splitlines() if ln.strip() and not ln.startswith("#")]
-    ts = np.array([float(r[0]) for r in rows])
-    T = np.tile(np.eye(4), (len(rows), 1, 1))
-    for i, r in enumerate(rows):
-        v = [float(x) for x in r[1:8]]
-        T[i, :3, 3] = v[:3]
-        T[i, :3, :3] = quat_xyzw_to_rot(v[3:])
-    return ts, T
 
 
 def write_ply(path: str | Path, points: np.ndarray, colors: np.ndarray | None = None) -> Path:

@@ -1,0 +1,83 @@
+import cv2
+import numpy as np
+import pytest
+from abot_devices import open_source
+from abot_devices.sim import SCENES, SimCamera
+from abot_edge.se3 import inv_T, make_T, so3_exp
+
+
+def warp_error(cam, a, b, T_a_b=None):
+    """Photometric error of frame b predicted from frame a by b's depth and T_a_b."""
+    fa, fb = cam.frame_with_gt(a), cam.frame_with_gt(b)
+    if T_a_b is None:
+        T_a_b = inv_T(fa["T_world_cam"]) @ fb["T_world_cam"]
+    H, W = fb["depth"].shape
+    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(cam.K).T
+    X = rays * fb["depth"][..., None]  # [H, W, 3] in b
+    Xa = X @ T_a_b[:3, :3].T + T_a_b[:3, 3]
+    z = Xa[..., 2]
+    ua = (cam.K[0, 0] * Xa[..., 0] / z + cam.K[0, 2] - 0.5).astype(np.float32)
+    va = (cam.K[1, 1] * Xa[..., 1] / z + cam.K[1, 2] - 0.5).astype(np.float32)
+    pred = cv2.remap(fa["image"].astype(np.float32), ua, va, cv2.INTER_LINEAR, borderValue=-1)
+    ok = (fb["depth"] > 0) & (z > 0.1) & (pred[..., 0] >= 0)
+    ok = cv2.erode(ok.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0  # away from occlusion edges
+    return float(np.abs(pred - fb["image"])[ok].mean()), float(ok.mean())
+
+
+@pytest.mark.parametrize("scene,traj", [("room", "handheld"), ("street", "drive"), ("field", "quadruped")])
+def test_ground_truth_is_geometrically_consistent(scene, traj):
+    cam = SimCamera(scene, traj, n_frames=40, seed=3)
+    a, b = 10, 13
+    true_err, frac = warp_error(cam, a, b)
+    fa, fb = cam.gt(a)["T_world_cam"], cam.gt(b)["T_world_cam"]
+    no_warp = float(np.abs(cam.frame_with_gt(a)["image"].astype(float) - cam.frame_with_gt(b)["image"]).mean())
+    T_true = inv_T(fa) @ fb
+    wrong = T_true @ make_T(so3_exp([0.0, 0.03, 0.0]), [0.05, 0.0, 0.0])
+    wrong_err, _ = warp_error(cam, a, b, wrong)
+    assert frac > 0.3
+    assert true_err < 0.45 * no_warp, (true_err, no_warp)
+    assert true_err < 0.5 * wrong_err, (true_err, wrong_err)
+
+
+def test_deterministic_by_seed_and_scene_list():
+    a = SimCamera("room", n_frames=5, seed=1)
+    b = SimCamera("room", n_frames=5, seed=1)
+    c = SimCamera("room", n_frames=5, seed=2)
+    fa, fb, fc = a.frame_with_gt(4), b.frame_with_gt(4), c.frame_with_gt(4)
+    assert np.array_equal(fa["image"], fb["image"]) and np.array_equal(fa["depth"], fb["depth"])
+    assert not np.array_equal(fa["image"], fc["image"])
+    assert set(SCENES) >= {"room", "street", "field", "loop"}
+
+
+def test_sim_source_spec_and_frames():
+    src = open_source("sim:street")
+    assert src.scene_name == "street" and src.trajectory == "drive"
+    cam = SimCamera("field", "quadruped", n_frames=6, width=224, height=126)
+    frames = list(cam)
+    assert len(frames) == 6 and frames[0].image.shape == (126, 224, 3) and frames[0].image.dtype == np.uint8
+    assert np.all(np.diff([f.t_ns for f in frames]) > 0)
+    z = cam.poses[:, 2, 3]
+    assert 0.25 < z.min() and z.max() < 0.45  # low quadruped viewpoint with gait bob
+    assert z.std() > 1e-3
+
+
+def test_loop_scene_revisits_and_street_does_not():
+    loop = SimCamera("loop", n_frames=600, seed=0)
+    p = loop.poses[:, :3, 3]
+    d = np.linalg.norm(p[:100, None] - p[None, 300:], axis=-1)
+    assert d.min() < 1.0  # comes back to where it started
+    street = SimCamera("street", n_frames=600, seed=0)
+    q = street.poses[:, :3, 3]
+    far = np.linalg.norm(q[:100, None] - q[None, 300:], axis=-1)
+    assert far.min() > 5.0
+
+
+def test_real_trajectories_when_available(shared_dir):
+    if not (shared_dir / "data" / "trajectories").is_dir():
+        pytest.skip("shared trajectories not available")
+    for traj in ("real:kitti00", "real:fr2_desk", "real:euroc_v102"):
+        cam = SimCamera("room" if "kitti" not in traj else "street", traj, n_frames=150, shared=shared_dir)
+        R = cam.poses[:, :3, :3]
+        assert np.abs(R @ R.transpose(0, 2, 1) - np.eye(3)).max() < 1e-6
+        assert np.linalg.norm(np.diff(cam.poses[:, :3, 3], axis=0), axis=1).sum() > 0.05, traj
