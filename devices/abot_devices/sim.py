@@ -245,17 +245,15 @@ def _rot_axis(axis: np.ndarray, angle: float) -> np.ndarray:
     return so3_exp(np.asarray(axis, float) * angle)
 
 
-def _poses_from_path(pos: np.ndarray, yaw_jitter=None, pitch=None, roll=None) -> np.ndarray:
+def _poses_from_path(pos: np.ndarray, yaw_jitter=None, pitch=None, roll=None, heading=None) -> np.ndarray:
+    """Poses looking along the heading (given, or from the path's direction)."""
     n = len(pos)
     T = np.tile(np.eye(4), (n, 1, 1))
+    if heading is None:
+        d = np.gradient(pos[:, :2], axis=0)
+        heading = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
     for i in range(n):
-        j = min(i + 1, n - 1)
-        fwd = pos[j] - pos[i] if j != i else pos[i] - pos[i - 1]
-        fwd = fwd.copy()
-        fwd[2] = 0.0
-        if np.linalg.norm(fwd) < 1e-9:
-            fwd = np.array([1.0, 0, 0])
-        R = look_rotation(fwd)
+        R = look_rotation(np.array([np.cos(heading[i]), np.sin(heading[i]), 0.0]))
         if yaw_jitter is not None:
             R = _rot_axis([0, 0, 1], yaw_jitter[i]) @ R
         if pitch is not None:
@@ -278,27 +276,31 @@ def _smooth_noise(rng, n: int, scale: float, corr: int) -> np.ndarray:
 WALK_AREA = {"room": (3.2, 2.2), "field": (25.0, 25.0), "street": (40.0, 1.0), "loop": (40.0, 1.0)}
 
 
-def _walk(rng, n: int, fps: float, speed: float, scene_name: str, turn: float) -> np.ndarray:
-    """A smooth walk that steers back toward the free area instead of leaving it."""
+def _walk(rng, n: int, fps: float, speed: float, scene_name: str, turn: float) -> tuple[np.ndarray, np.ndarray]:
+    """A smooth walk that steers to stay in the free area. Returns positions
+    ``[n, 3]`` and headings ``[n]``; the turn rate is limited (<= 60 deg/s)
+    so no frame ever jumps."""
     ax, ay = WALK_AREA[scene_name]
-    pos = np.zeros((n, 3))
-    p = np.array([0.0, -2.0 if scene_name in ("street", "loop") else 0.0])
-    h = rng.uniform(-np.pi, np.pi) if scene_name not in ("street", "loop") else float(rng.choice([0.0, np.pi]))
+    street = scene_name in ("street", "loop")
+    pos, head = np.zeros((n, 3)), np.zeros(n)
+    p = np.array([0.0, -2.0 if street else 0.0])
+    h = float(rng.choice([0.0, np.pi])) if street else rng.uniform(-np.pi, np.pi)
     wobble = _smooth_noise(rng, n, turn, int(fps))
+    max_turn = np.radians(60.0) / fps
     for i in range(n):
-        pos[i, :2] = p
-        if scene_name in ("street", "loop"):
-            h_target = 0.0 if np.cos(h) >= 0 else np.pi
-            h += 0.05 * np.angle(np.exp(1j * (h_target - h))) + wobble[i] * 0.2
+        pos[i, :2], head[i] = p, h
+        if street:  # keep to the street's centre line y = -2, in either direction
+            base = 0.0 if np.cos(h) >= 0 else np.pi
+            target = base - np.sign(np.cos(h)) * 0.3 * np.tanh(p[1] + 2.0)
+            dh = 0.1 * np.angle(np.exp(1j * (target - h))) + wobble[i] * 0.3
         else:
-            h += wobble[i]
-            nxt = p + 1.5 * speed * np.array([np.cos(h), np.sin(h)])
-            if abs(nxt[0]) > ax or abs(nxt[1]) > ay:  # about to leave: turn toward the centre
-                to_c = np.arctan2(-p[1], -p[0])
-                h += 0.15 * np.angle(np.exp(1j * (to_c - h)))
+            dh = wobble[i]
+            ahead = p + 2.0 * np.array([np.cos(h), np.sin(h)])
+            if abs(ahead[0]) > ax or abs(ahead[1]) > ay:  # heading out: turn toward the centre
+                dh += 0.3 * np.angle(np.exp(1j * (np.arctan2(-p[1], -p[0]) - h)))
+        h += float(np.clip(dh, -max_turn, max_turn))
         p = p + speed / fps * np.array([np.cos(h), np.sin(h)])
-        p = np.clip(p, [-ax - 0.5, -ay - 0.5], [ax + 0.5, ay + 0.5])
-    return pos
+    return pos, head
 
 
 def make_trajectory(kind: str, n: int, fps: float, seed: int, scene_name: str, shared: Path | None = None):
@@ -315,21 +317,24 @@ def make_trajectory(kind: str, n: int, fps: float, seed: int, scene_name: str, s
         pos = start + np.cumsum(step, 0)
         return _poses_from_path(pos, pitch=_smooth_noise(rng, n, 0.01, 5)), t
     if kind == "handheld":
-        pos = _walk(rng, n, fps, rng.uniform(0.5, 1.2), scene_name, 0.03) + [0, 0, 1.5]
+        pos, head = _walk(rng, n, fps, rng.uniform(0.5, 1.2), scene_name, 0.03)
+        pos += [0, 0, 1.5]
         pos[:, 2] += _smooth_noise(rng, n, 0.05, int(fps / 2))
         return _poses_from_path(
             pos,
             yaw_jitter=_smooth_noise(rng, n, 0.15, int(fps / 2)),
             pitch=_smooth_noise(rng, n, 0.12, int(fps / 2)),
             roll=_smooth_noise(rng, n, 0.05, int(fps / 2)),
+            heading=head,
         ), t
     if kind == "quadruped":
         speed = rng.uniform(0.6, 1.5)
         gait = rng.uniform(1.6, 2.6)  # Hz
-        pos = _walk(rng, n, fps, speed, scene_name, 0.03) + [0, 0, 0.35]
+        pos, head = _walk(rng, n, fps, speed, scene_name, 0.03)
+        pos += [0, 0, 0.35]
         pos[:, 2] += 0.02 * np.sin(2 * np.pi * gait * t)
         return _poses_from_path(
-            pos, pitch=0.03 * np.sin(2 * np.pi * gait * t + 0.5), roll=0.04 * np.sin(np.pi * gait * t)
+            pos, pitch=0.03 * np.sin(2 * np.pi * gait * t + 0.5), roll=0.04 * np.sin(np.pi * gait * t), heading=head
         ), t
     if kind == "orbit":
         r = rng.uniform(8.0, 14.0) if scene_name != "room" else 2.5

@@ -23,6 +23,9 @@ class ModelConfig:
     img_h: int = 112
     img_w: int = 196
     patch: int = 14
+    # early fusion: the patch embedding also sees the previous frame (6 input
+    # channels); the encoder graph then takes ``image_prev``. Small presets only.
+    stem_prev: bool = False
     # encoder (DINOv2-style ViT with registers)
     enc_dim: int = 64
     enc_depth: int = 2
@@ -185,6 +188,26 @@ PRESETS: dict[str, ModelConfig] = {
         pose_hidden=2048,
         refiner_dim=192,
         refiner_heads=4,
+    ),
+    # The bundled default model: ~3M params, 224x126, early fusion stem.
+    "edge": ModelConfig(
+        name="edge",
+        img_h=126,
+        img_w=224,
+        stem_prev=True,
+        enc_dim=128,
+        enc_depth=4,
+        enc_heads=4,
+        dec_dim=128,
+        dec_depth=4,
+        dec_heads=4,
+        head_dim=128,
+        head_depth=1,
+        head_heads=4,
+        camera_dim=64,
+        pose_hidden=256,
+        refiner_dim=64,
+        refiner_heads=2,
     ),
     # The paper: ViT-L/14 with 4 registers, 36-block 1024-d decoder, 16 heads,
     # Pi3 heads. ~996M without the refiner, refiner ~4.75M.

@@ -48,7 +48,10 @@ def geodesic_angle(R_a: torch.Tensor, R_b: torch.Tensor) -> torch.Tensor:
     """Angle (rad) of ``R_a^T R_b``; ``[..., 3, 3] -> [...]``."""
     Rr = R_a.transpose(-1, -2) @ R_b
     tr = Rr[..., 0, 0] + Rr[..., 1, 1] + Rr[..., 2, 2]
-    return torch.acos(((tr - 1) / 2).clamp(-1 + 1e-7, 1 - 1e-7))
+    v = torch.stack([Rr[..., 2, 1] - Rr[..., 1, 2], Rr[..., 0, 2] - Rr[..., 2, 0], Rr[..., 1, 0] - Rr[..., 0, 1]], -1)
+    # atan2 form: exact near 0 and pi, finite gradient everywhere (eps under the sqrt)
+    sin = 0.5 * ((v * v).sum(-1) + 1e-14).sqrt()
+    return torch.atan2(sin, (tr - 1) / 2)
 
 
 def make_T(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:

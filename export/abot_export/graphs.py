@@ -25,7 +25,10 @@ def graph_specs(cfg: ModelConfig) -> dict[str, dict[str, dict[str, list]]]:
     H, W, P, C, G = cfg.img_h, cfg.img_w, cfg.n_patches, cfg.enc_dim, cfg.dense_dim
     Dz, Dr = cfg.camera_dim, cfg.refiner_dim
     specs = {
-        "encoder": {"inputs": {"image": [1, 3, H, W]}, "outputs": {"patch_tokens": [1, P, C]}},
+        "encoder": {
+            "inputs": {"image": [1, 3, H, W], **({"image_prev": [1, 3, H, W]} if cfg.stem_prev else {})},
+            "outputs": {"patch_tokens": [1, P, C]},
+        },
         "decoder_step": {
             "inputs": {
                 "patch_tokens": [1, P, C],
@@ -65,8 +68,8 @@ class EncoderGraph(nn.Module):
         # Resampled once in torch: the graph carries the exact same table.
         self.register_buffer("pos_embed", model.encoder.interpolated_pos_embed().detach().clone())
 
-    def forward(self, image: torch.Tensor) -> torch.Tensor:
-        return self.model.encode(image, self.pos_embed)
+    def forward(self, image: torch.Tensor, image_prev: torch.Tensor | None = None) -> torch.Tensor:
+        return self.model.encode(image, self.pos_embed, images_prev=image_prev)
 
 
 class DecoderStepGraph(nn.Module):
@@ -123,7 +126,7 @@ def example_inputs(cfg: ModelConfig, graph: str, device="cpu", dtype=torch.float
     for name, shape in graph_specs(cfg)[graph]["inputs"].items():
         if name in ("kv_valid", "f_valid"):
             t = (torch.arange(shape[0]) % 2 == 0).float()
-        elif name == "image":
+        elif name in ("image", "image_prev"):
             t = torch.rand(shape, generator=gen)
         else:
             t = torch.randn(shape, generator=gen)

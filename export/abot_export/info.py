@@ -47,8 +47,8 @@ class _MetaEncoder(torch.nn.Module):
         super().__init__()
         self.model = model
 
-    def forward(self, image):
-        return self.model.encode(image)
+    def forward(self, image, image_prev=None):
+        return self.model.encode(image, images_prev=image_prev)
 
 
 def model_info(cfg: ModelConfig) -> dict:

@@ -47,7 +47,7 @@ class Encoder(nn.Module):
         C = cfg.enc_dim
         self.cfg = cfg
         self.patch_embed = nn.Module()
-        self.patch_embed.proj = nn.Conv2d(3, C, cfg.patch, cfg.patch)
+        self.patch_embed.proj = nn.Conv2d(6 if cfg.stem_prev else 3, C, cfg.patch, cfg.patch)
         self.cls_token = nn.Parameter(torch.zeros(1, 1, C))
         self.pos_embed = nn.Parameter(torch.zeros(1, 1 + cfg.enc_pos_grid**2, C))
         self.register_tokens = nn.Parameter(torch.zeros(1, cfg.enc_registers, C))
@@ -205,6 +205,7 @@ class StreamState:
     g_prev: torch.Tensor | None = None
     f_hist: torch.Tensor | None = None
     n_frames: int = 0
+    img_prev: torch.Tensor | None = None  # only with cfg.stem_prev
 
     def cached_frames(self) -> int:
         return 0 if not self.kv else self.kv[0][0].shape[1]
@@ -252,11 +253,28 @@ class ABotRecon(nn.Module):
         nn.init.normal_(enc.register_tokens, std=1e-6)
         nn.init.normal_(self.register_token, std=1e-6)
         nn.init.normal_(self.camera_token, std=0.02)
+        # adjacent frames barely move: start the relative pose at the identity
+        with torch.no_grad():
+            self.camera_head.fc_rot.bias.copy_(torch.eye(3).flatten())
+            self.camera_head.fc_rot.weight.mul_(0.1)
+            self.camera_head.fc_t.weight.mul_(0.1)
+            if self.refiner is not None:  # and the refiner at a zero residual
+                self.refiner.phi_o[-1].weight.mul_(0.1)
 
     # -------------------------------------------------------------- per frame
-    def encode(self, images: torch.Tensor, pos_embed: torch.Tensor | None = None) -> torch.Tensor:
-        """images ``[N, 3, H, W]`` RGB in [0, 1] -> patch tokens ``[N, P, C]``."""
+    def encode(
+        self, images: torch.Tensor, pos_embed: torch.Tensor | None = None, images_prev: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """images ``[N, 3, H, W]`` RGB in [0, 1] -> patch tokens ``[N, P, C]``.
+
+        With ``cfg.stem_prev`` the previous frames ``images_prev`` (same
+        shape; the frame itself for a stream's first frame) are stacked on
+        the channels before the patch embedding."""
         x = (images - self.image_mean) / self.image_std
+        if self.cfg.stem_prev:
+            if images_prev is None:
+                raise ValueError("cfg.stem_prev needs images_prev")
+            x = torch.cat([x, (images_prev - self.image_mean) / self.image_std], dim=1)  # [N, 6, H, W]
         return self.encoder(x, pos_embed)
 
     def frame_tokens(self, patches: torch.Tensor) -> torch.Tensor:
@@ -402,8 +420,14 @@ class ABotRecon(nn.Module):
         return self._decode(x, ctx)
 
     # ----------------------------------------------------------- full modes
-    def forward_sequence(self, images: torch.Tensor, attn_impl: str = "window") -> dict[str, torch.Tensor]:
-        """A clip, all frames at once (training / reference).
+    def forward(self, images: torch.Tensor, refine: bool = True) -> dict[str, torch.Tensor]:
+        return self.forward_sequence(images, refine=refine)
+
+    def forward_sequence(
+        self, images: torch.Tensor, attn_impl: str = "window", refine: bool = True
+    ) -> dict[str, torch.Tensor]:
+        """A clip, all frames at once (training / reference). ``refine=False``
+        skips the refiner (training stage I: dw = 0).
 
         images ``[B, S, 3, H, W]`` RGB in [0, 1]. Returns
           points      ``[B, S, H, W, 3]`` local point map in each frame's camera (OpenCV axes)
@@ -417,7 +441,8 @@ class ABotRecon(nn.Module):
         """
         cfg = self.cfg
         B, S = images.shape[:2]
-        patches = self.encode(images.flatten(0, 1))  # [B*S, P, D]
+        prev = torch.cat([images[:, :1], images[:, :-1]], dim=1)  # frame 0 sees itself
+        patches = self.encode(images.flatten(0, 1), images_prev=prev.flatten(0, 1))  # [B*S, P, D]
         hidden = self.decode_sequence(self.frame_tokens(patches), B, S, attn_impl)  # [B*S, T, 2D]
         points, conf = self.dense_head(hidden)
         z = self.descriptor(hidden).view(B, S, -1)  # [B, S, Dz]
@@ -428,7 +453,7 @@ class ABotRecon(nn.Module):
         }
         q, rot9, t = self.relative_pose(z[:, :-1].flatten(0, 1), z[:, 1:].flatten(0, 1))
         rot_init = svd_orthogonalize(rot9).view(B, S - 1, 3, 3)
-        if self.refiner is not None and S > 1:
+        if self.refiner is not None and refine and S > 1:
             g = hidden[:, cfg.n_special :].reshape(B, S, cfg.n_patches, -1)  # [B, S, P, 2D]
             f = self.refiner.pair_feature(q, g[:, :-1].flatten(0, 1), g[:, 1:].flatten(0, 1)).view(B, S - 1, -1)
             K = cfg.window
@@ -460,7 +485,8 @@ class ABotRecon(nn.Module):
         cfg = self.cfg
         B = image.shape[0]
         K = cfg.window
-        x = self.frame_tokens(self.encode(image))  # [B, T, D]
+        prev = image if state.img_prev is None else state.img_prev
+        x = self.frame_tokens(self.encode(image, images_prev=prev))  # [B, T, D]
         n = state.cached_frames()
         if n:
             cache = state.kv
@@ -496,7 +522,14 @@ class ABotRecon(nn.Module):
             new_kv.append(
                 (torch.cat([ck, k[:, None]], 1)[:, -(K - 1) :], torch.cat([cv, v[:, None]], 1)[:, -(K - 1) :])
             )
-        new_state = StreamState(kv=new_kv, z_prev=z, g_prev=g, f_hist=f_hist, n_frames=state.n_frames + 1)
+        new_state = StreamState(
+            kv=new_kv,
+            z_prev=z,
+            g_prev=g,
+            f_hist=f_hist,
+            n_frames=state.n_frames + 1,
+            img_prev=image if cfg.stem_prev else None,
+        )
         return out, new_state
 
 

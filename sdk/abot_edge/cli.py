@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import signal
 import sys
 import time
@@ -283,6 +284,58 @@ def cmd_demo(args) -> int:
     return 0 if report["ok"] and summary["status"] == "completed" else 1
 
 
+def cmd_train(args) -> int:
+    _need_export()
+    import torch
+    from abot_export.config import get_config
+    from abot_export.train.data import SimClips
+    from abot_export.train.trainer import TrainConfig, fit, make_model
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if args.init and args.init_pi3:
+        raise AbotEdgeError("pass at most one of --init CKPT and --init-pi3 FILE")
+    if not (args.data == "sim" or args.data.startswith("sim:")):
+        raise AbotEdgeError(f"--data {args.data!r}: this version trains on the simulated camera: sim[:SEED_BASE]")
+    seed_base = int(args.data.split(":", 1)[1]) if ":" in args.data else 0
+    out = Path(args.out)
+    resume = (out / "last" / "state.json").is_file()
+    model, info = make_model(get_config(args.config), None if resume else args.init, args.init_pi3, args.seed)
+    if resume:
+        from abot_export.checkpoint import load_checkpoint
+
+        model, _ = load_checkpoint(out / "last" / "model.safetensors")
+    tc = TrainConfig(
+        stage=args.stage,
+        steps=args.steps,
+        lr=args.lr,
+        clip_len=args.clip_len,
+        batch=args.batch,
+        warmup=args.warmup,
+        seed=args.seed,
+        ckpt_every=args.ckpt_every,
+        adjacent_only=args.adjacent_only,
+        cpu_bf16=args.cpu_bf16,
+    )
+    torch.manual_seed(args.seed + int(os.environ.get("RANK", 0)))
+    if int(os.environ.get("WORLD_SIZE", 1)) > 1:
+        import torch.distributed as dist
+
+        dist.init_process_group("nccl" if args.device == "cuda" else "gloo")
+    data = SimClips(
+        model.cfg.img_w,
+        model.cfg.img_h,
+        args.clip_len,
+        seed_base=seed_base,
+        rng_seed=args.seed + 7919 * int(os.environ.get("RANK", 0)),
+    )
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "run.json").write_text(json.dumps({"args": vars(args) | {"fn": None}, "init": info}, indent=1, default=str))
+    tr = fit(model, tc, data, out, resume=resume, device=args.device)
+    print(json.dumps({"out": str(out), "step": tr.step, "stage": args.stage}))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="abot-edge", description="Streaming ABot-Recon on onnxruntime")
     p.add_argument("-v", "--verbose", action="store_true")
@@ -325,6 +378,26 @@ def build_parser() -> argparse.ArgumentParser:
     m = sub.add_parser("model-info", help="parameters, tokens and FLOPs of a preset")
     m.add_argument("--config", default="tiny")
     m.set_defaults(fn=cmd_model_info)
+
+    t = sub.add_parser("train", help="train on the simulated camera (needs the export extra)")
+    t.add_argument("--config", default="edge")
+    t.add_argument("--data", default="sim", help="sim[:SEED_BASE]")
+    t.add_argument("--stage", default="I", choices=["I", "II", "III"])
+    t.add_argument("--steps", type=int, required=True, help="total steps (a resumed run continues to this)")
+    t.add_argument("--out", required=True)
+    t.add_argument("--init", default=None, help="our checkpoint (file or training dir) to start from")
+    t.add_argument("--init-pi3", default=None, help="Pi3 checkpoint (.safetensors / .pth)")
+    t.add_argument("--lr", type=float, default=3e-4)
+    t.add_argument("--warmup", type=int, default=100)
+    t.add_argument("--clip-len", type=int, default=12)
+    t.add_argument("--batch", type=int, default=1)
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--ckpt-every", type=int, default=100)
+    t.add_argument("--threads", type=int, default=None)
+    t.add_argument("--device", default="cpu")
+    t.add_argument("--adjacent-only", action="store_true", help="ablation: adjacent-pair pose loss only")
+    t.add_argument("--cpu-bf16", action="store_true")
+    t.set_defaults(fn=cmd_train)
 
     d = sub.add_parser("demo", help="export -> verify -> stream, end to end on this machine")
     d.add_argument("--out", default="out/demo")

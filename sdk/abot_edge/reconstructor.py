@@ -164,6 +164,9 @@ class StreamingReconstructor:
         d_in, d_out = g["decoder_step"].inputs, g["decoder_step"].outputs
         z = lambda shape: np.zeros(shape, np.float32)  # noqa: E731
         self._image = z(g["encoder"].inputs["image"])
+        # early-fusion packages also take the previous frame (the frame itself after a reset)
+        self._stem_prev = "image_prev" in g["encoder"].inputs
+        self._image_prev = z(g["encoder"].inputs["image"])
         self._tokens = z(g["encoder"].outputs["patch_tokens"])
         self.ring = KVRing(d_in["kv_cache"])
         self._hidden = [z(d_out["hidden"]), z(d_out["hidden"])]  # ping-pong: this frame, previous frame
@@ -179,7 +182,10 @@ class StreamingReconstructor:
             self._f_valid = z(r_in["f_valid"])
             self._dw = z(g["refiner"].outputs["dw"])
             self._f = z(g["refiner"].outputs["f"])
-        self._enc.bind({"image": self._image}, {"patch_tokens": self._tokens})
+        enc_in = {"image": self._image}
+        if self._stem_prev:
+            enc_in["image_prev"] = self._image_prev
+        self._enc.bind(enc_in, {"patch_tokens": self._tokens})
         if self._dense is not None:
             self._dense_out = {"points": self._points, "conf": self._conf}
         self.chain = PoseChain()
@@ -251,6 +257,11 @@ class StreamingReconstructor:
         if self._last_size is not None and size != self._last_size:
             self.stats["size_changes"] += 1
         self._last_size = size
+        if self._stem_prev:
+            if self.index == 0:
+                self._image_prev[0] = frame.transpose(2, 0, 1)
+            else:
+                self._image_prev[:] = self._image
         self._image[0] = frame.transpose(2, 0, 1)
         lat = {"encoder": self._enc.run()}
 

@@ -184,7 +184,7 @@ def test_own_checkpoint_round_trip(tmp_path, tiny):
 
 
 def test_config_presets_and_errors():
-    assert set(PRESETS) == {"tiny", "small", "base", "large"}
+    assert set(PRESETS) == {"tiny", "small", "base", "edge", "large"}
     assert ModelConfig.from_dict(PRESETS["small"].to_dict()) == PRESETS["small"]
     with pytest.raises(ValueError, match="unknown config"):
         get_config("huge")
@@ -215,3 +215,21 @@ def test_so3_helpers():
     wn = w / w.norm(dim=-1, keepdim=True) * 1.3
     assert (so3_log(so3_exp(wn)) - wn).abs().max() < 1e-9
     assert (svd_orthogonalize(R.reshape(50, 9) * 3.0) - R).abs().max() < 1e-9
+
+
+def test_early_fusion_stem_streaming_equals_sequence():
+    cfg = get_config("tiny").with_(stem_prev=True, window=4)
+    model = build_model(cfg, seed=2, init="unit")
+    imgs = _clip(cfg, 9, seed=6)
+    with torch.no_grad():
+        seq = model.forward_sequence(imgs)
+    outs, _ = _stream(model, imgs)
+    for i in range(1, 9):
+        assert (outs[i]["T_prev_cur"] - seq["T_prev_cur"][:, i - 1]).abs().max() <= 1e-4
+        assert (outs[i]["points"] - seq["points"][:, i]).abs().max() <= 1e-4
+    # the stem really sees the previous frame
+    moved = imgs.clone()
+    moved[:, 3] = torch.rand_like(moved[:, 3])
+    with torch.no_grad():
+        seq2 = model.forward_sequence(moved)
+    assert (seq2["points"][:, 4] - seq["points"][:, 4]).abs().max() > 1e-3

@@ -1,0 +1,183 @@
+"""Training data: posed sequences, clip sampling (paper appendix "Temporal
+Sampling"), and the simulated camera as one such dataset.
+
+A real dataset plugs in by implementing ``PosedSequence``: ``len(seq)`` and
+``seq.frame(i) -> {"image": uint8 [H, W, 3], "depth": float32 [H, W] (0 =
+invalid), "K": [3, 3], "T_world_cam": [4, 4]}``.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+import torch
+
+SAMPLERS = ("forward", "adaptive", "foldback")
+
+
+class PosedSequence(Protocol):
+    def __len__(self) -> int: ...
+
+    def frame(self, i: int) -> dict: ...
+
+
+def sample_clip(
+    n_frames: int, clip_len: int, mode: str, interval: tuple[int, int], rng: np.random.Generator, per_step: bool = False
+) -> list[int]:
+    """Frame indices of one clip from a sequence of ``n_frames``.
+
+    forward: one stride from ``interval`` for the whole clip, chronological.
+    adaptive: forward only; the stride's upper bound shrinks until the clip
+      fits; ``per_step`` draws each step's stride independently.
+    foldback: walk with a stride from ``interval``; at a boundary turn round
+      and draw a new stride (long clips from short sequences, no jumps).
+    """
+    a, b = interval
+    if not 1 <= a <= b:
+        raise ValueError(f"{interval=} must satisfy 1 <= a <= b")
+    if mode not in SAMPLERS:
+        raise ValueError(f"unknown {mode=}; one of {SAMPLERS}")
+    if n_frames < 2:
+        raise ValueError(f"sequence of {n_frames} frames is too short")
+    if mode == "forward":
+        feasible = [s for s in range(a, b + 1) if (clip_len - 1) * s < n_frames]
+        if not feasible:
+            raise ValueError(f"no stride in {interval} fits {clip_len} frames in {n_frames}; use foldback")
+        s = int(rng.choice(feasible))
+        start = int(rng.integers(0, n_frames - (clip_len - 1) * s))
+        return [start + k * s for k in range(clip_len)]
+    if mode == "adaptive":
+        hi = b
+        while hi > 1 and (clip_len - 1) * hi >= n_frames:
+            hi -= 1
+        lo = min(a, hi)
+        if (clip_len - 1) * lo >= n_frames:
+            raise ValueError(f"{clip_len} frames do not fit in {n_frames} even at stride {lo}; use foldback")
+        if per_step:
+            steps = rng.integers(lo, hi + 1, clip_len - 1)
+            while steps.sum() >= n_frames:
+                steps[np.argmax(steps)] -= 1
+        else:
+            steps = np.full(clip_len - 1, int(rng.integers(lo, hi + 1)))
+        start = int(rng.integers(0, n_frames - int(steps.sum())))
+        return [start, *(start + np.cumsum(steps)).tolist()]
+    # foldback
+    idx = [int(rng.integers(0, n_frames))]
+    direction = 1 if rng.random() < 0.5 else -1
+    s = int(rng.integers(a, b + 1))
+    while len(idx) < clip_len:
+        nxt = idx[-1] + direction * s
+        if not 0 <= nxt < n_frames:
+            direction = -direction
+            s = int(rng.integers(a, b + 1))
+            nxt = idx[-1] + direction * s
+            nxt = min(max(nxt, 0), n_frames - 1)
+        idx.append(nxt)
+    return idx
+
+
+class SimSequence:
+    """A simulated-camera sequence as a ``PosedSequence`` (frames rendered on demand)."""
+
+    def __init__(
+        self, scene: str, trajectory: str | None, n_frames: int, width: int, height: int, seed: int, fps: float = 15.0
+    ):
+        from abot_devices.sim import SimCamera
+
+        self.cam = SimCamera(scene, trajectory, n_frames=n_frames, fps=fps, width=width, height=height, seed=seed)
+
+    def __len__(self) -> int:
+        return self.cam.n_frames
+
+    def frame(self, i: int) -> dict:
+        return self.cam.frame_with_gt(i)
+
+
+TRAIN_MIX = (
+    ("room", "handheld"),
+    ("room", "quadruped"),
+    ("street", "drive"),
+    ("street", "quadruped"),
+    ("field", "quadruped"),
+    ("field", "handheld"),
+    ("loop", "orbit"),
+)
+
+
+class SimClips:
+    """Endless clips from freshly generated simulated sequences.
+
+    Seeds ``seed_base + k`` for k = 0, 1, ...: training uses one seed range,
+    held-out evaluation another, so textures, layouts and paths never repeat.
+    """
+
+    def __init__(
+        self,
+        width: int,
+        height: int,
+        clip_len: int,
+        seed_base: int = 0,
+        seqs_live: int = 6,
+        frames_per_seq: int = 240,
+        interval: tuple[int, int] = (1, 3),
+        mix=TRAIN_MIX,
+        rng_seed: int = 0,
+        reuse: int = 20,
+    ):
+        self.W, self.H, self.clip_len = width, height, clip_len
+        self.seed_base, self.seqs_live, self.frames_per_seq, self.interval = (
+            seed_base,
+            seqs_live,
+            frames_per_seq,
+            interval,
+        )
+        self.mix, self.reuse = mix, reuse
+        self.rng = np.random.default_rng(rng_seed)
+        self.k = 0
+        self.live: list[list] = []
+
+    def _new_seq(self, k: int | None = None) -> list:
+        k = self.k if k is None else k
+        scene, traj = self.mix[k % len(self.mix)]
+        seq = SimSequence(scene, traj, self.frames_per_seq, self.W, self.H, self.seed_base + k)
+        if k == self.k:
+            self.k += 1
+        return [seq, 0, k]
+
+    def state(self) -> dict:
+        """Everything needed to continue the exact same stream of clips."""
+        return {"rng": self.rng.bit_generator.state, "k": self.k, "live": [[k, used] for _, used, k in self.live]}
+
+    def load_state(self, st: dict) -> None:
+        self.rng.bit_generator.state = st["rng"]
+        self.live = []
+        for k, used in st["live"]:
+            seq = self._new_seq(k)
+            seq[1] = used
+            self.live.append(seq)
+        self.k = st["k"]
+
+    def next_clip(self) -> dict[str, torch.Tensor]:
+        while len(self.live) < self.seqs_live:
+            self.live.append(self._new_seq())
+        slot = int(self.rng.integers(len(self.live)))
+        seq, used, _ = self.live[slot]
+        if used >= self.reuse:  # retire a sequence after `reuse` clips: keep the data fresh
+            self.live[slot] = self._new_seq()
+            seq, used, _ = self.live[slot]
+        self.live[slot][1] = used + 1
+        mode = str(self.rng.choice(["adaptive", "foldback"]))
+        idx = sample_clip(len(seq), self.clip_len, mode, self.interval, self.rng)
+        return collate([seq.frame(i) for i in idx])
+
+
+def collate(frames: list[dict]) -> dict[str, torch.Tensor]:
+    """Frames of one clip -> tensors with a batch axis of 1."""
+    img = np.stack([f["image"] for f in frames]).astype(np.float32) / 255.0  # [S, H, W, 3]
+    return {
+        "images": torch.from_numpy(img).permute(0, 3, 1, 2)[None].contiguous(),  # [1, S, 3, H, W]
+        "depth": torch.from_numpy(np.stack([f["depth"] for f in frames]))[None].float(),  # [1, S, H, W]
+        "K": torch.from_numpy(np.stack([f["K"] for f in frames]))[None].float(),  # [1, S, 3, 3]
+        "T_world_cam": torch.from_numpy(np.stack([f["T_world_cam"] for f in frames]))[None].double(),  # [1, S, 4, 4]
+    }

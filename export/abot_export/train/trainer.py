@@ -1,0 +1,307 @@
+"""Trainer: stages I-III, AdamW + warm-up/cosine, EMA, grad clip, bf16 on GPU,
+resumable safetensors checkpoints, JSONL metrics, DDP through torchrun."""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from ..checkpoint import load_checkpoint, load_pi3, save_checkpoint
+from ..config import ModelConfig
+from ..model import ABotRecon, build_model
+from . import losses as L
+
+log = logging.getLogger(__name__)
+STAGES = ("I", "II", "III")
+CONF_BRANCH = ("conf_decoder.", "conf_head.")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    stage: str = "I"
+    steps: int = 1000
+    lr: float = 1e-4  # peak; stage II: the rest of the model (the paper's 2e-5 at fine-tune scale)
+    lr_refiner: float = 2.5e-4  # stage II: the new refiner (paper: 5e-5 vs 2e-5, the same 2.5x)
+    lr_min: float = 1e-6
+    warmup: int = 100
+    weight_decay: float = 0.05
+    clip_len: int = 12
+    batch: int = 1  # clips per step per process
+    gamma: float = 0.5
+    w_pose: float = 1.0
+    w_trans: float = 1.0
+    w_rot: float = 1.0
+    w_smooth: float = 0.1
+    w_pts: float = 0.5
+    w_normal: float = 0.1
+    w_conf: float = 1.0
+    adjacent_only: bool = False  # the ablation without composition
+    ema: float = 0.999
+    grad_clip: float = 1.0
+    seed: int = 0
+    log_every: int = 10
+    ckpt_every: int = 200
+    bf16: bool = True  # on CUDA; on CPU only with cpu_bf16
+    cpu_bf16: bool = False
+
+    def __post_init__(self):
+        if self.stage not in STAGES:
+            raise ValueError(f"unknown stage={self.stage!r}; one of {STAGES}")
+
+
+def lr_at(step: int, tc: TrainConfig, peak: float) -> float:
+    if step < tc.warmup:
+        return peak * (step + 1) / tc.warmup
+    p = min(1.0, (step - tc.warmup) / max(1, tc.steps - tc.warmup))
+    return tc.lr_min + 0.5 * (peak - tc.lr_min) * (1 + math.cos(math.pi * p))
+
+
+def trainable(model: ABotRecon, stage: str) -> dict[str, list[nn.Parameter]]:
+    """Parameter groups per stage: I = all but refiner and conf branch;
+    II = refiner (own lr) + the rest but the conf branch; III = conf branch only."""
+    groups: dict[str, list[nn.Parameter]] = {"main": [], "refiner": []}
+    for name, p in model.named_parameters():
+        is_conf = name.startswith(CONF_BRANCH)
+        is_ref = name.startswith("refiner.")
+        use = (
+            (stage == "III" and is_conf)
+            or (stage == "I" and not (is_conf or is_ref))
+            or (stage == "II" and not is_conf)
+        )
+        p.requires_grad_(use)
+        if use:
+            groups["refiner" if is_ref and stage == "II" else "main"].append(p)
+    return {k: v for k, v in groups.items() if v}
+
+
+def compute_losses(model: ABotRecon, batch: dict, tc: TrainConfig) -> dict[str, torch.Tensor]:
+    cfg = model.cfg
+    out = model.forward_sequence(batch["images"], refine=tc.stage != "I")
+    pts_gt = L.points_from_depth(batch["depth"], batch["K"])
+    valid = (batch["depth"] > 0).float()
+    pts_gt, T_gt, _ = L.normalise_clip(pts_gt, valid, batch["T_world_cam"])
+    T_rel = out["T_prev_cur"].double()
+    res = L.pose_loss(T_rel, T_gt, cfg.window, tc.gamma, tc.w_trans, tc.w_rot, tc.adjacent_only)
+    pts = out["points"].float()
+    res["pts"] = L.point_loss(pts, pts_gt, valid)
+    res["normal"] = L.normal_loss(pts, pts_gt, valid)
+    res["smooth"] = L.smooth_loss(out["dw"].float())
+    total = tc.w_pose * res["pose"].float() + tc.w_pts * res["pts"] + tc.w_normal * res["normal"]
+    if tc.stage == "II":
+        total = total + tc.w_smooth * res["smooth"]
+    if tc.stage == "III":
+        res["conf"] = L.conf_loss(out["conf"].float(), pts.detach(), pts_gt, valid)
+        total = tc.w_conf * res["conf"]
+    res["loss"] = total
+    return res
+
+
+class Trainer:
+    def __init__(self, model: ABotRecon, tc: TrainConfig, out_dir: str | Path, device: str = "cpu"):
+        self.tc, self.device = tc, torch.device(device)
+        self.out = Path(out_dir)
+        self.rank = int(os.environ.get("RANK", 0))
+        self.world = int(os.environ.get("WORLD_SIZE", 1))
+        self.model = model.to(self.device).train()
+        groups = trainable(self.model, tc.stage)
+        self.group_names = list(groups)
+        peaks = {"main": tc.lr, "refiner": tc.lr_refiner}
+        self.peaks = [peaks[g] for g in self.group_names]
+        self.opt = torch.optim.AdamW(
+            [{"params": groups[g], "lr": peaks[g]} for g in self.group_names],
+            weight_decay=tc.weight_decay,
+            betas=(0.9, 0.95),
+        )
+        self.ema = {n: p.detach().clone() for n, p in self.model.named_parameters()}
+        self.step = 0
+        self.ddp = None
+        if self.world > 1:
+            from torch.nn.parallel import DistributedDataParallel
+
+            self.ddp = DistributedDataParallel(self.model, find_unused_parameters=True)
+
+    # ---------------------------------------------------------------- step
+    def train_step(self, batches: list[dict]) -> dict[str, float]:
+        """One optimiser step over ``batches`` (clips of this process); the
+        loss is the mean over clips (and, through DDP, over processes)."""
+        tc = self.tc
+        for g, peak in zip(self.opt.param_groups, self.peaks, strict=True):
+            g["lr"] = lr_at(self.step, tc, peak)
+        self.opt.zero_grad(set_to_none=True)
+        logs: dict[str, float] = {}
+        use_bf16 = tc.bf16 and (self.device.type == "cuda" or tc.cpu_bf16)
+        net = self.ddp or self.model
+        for b in batches:
+            b = {k: v.to(self.device) for k, v in b.items()}
+            with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=use_bf16):
+                res = compute_losses(_DDPModelView(self.ddp) if self.ddp else net, b, tc)
+            (res["loss"] / len(batches)).backward()
+            for k, v in res.items():
+                logs[k] = logs.get(k, 0.0) + float(v.detach()) / len(batches)
+        params = [p for g in self.opt.param_groups for p in g["params"]]
+        logs["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(params, tc.grad_clip))
+        self.opt.step()
+        with torch.no_grad():
+            for n, p in self.model.named_parameters():
+                if p.requires_grad:
+                    self.ema[n].lerp_(p.detach(), 1 - tc.ema)
+        self.step += 1
+        logs["lr"] = self.opt.param_groups[0]["lr"]
+        logs["step"] = self.step
+        return logs
+
+    # ---------------------------------------------------------- checkpoint
+    def ema_model(self) -> ABotRecon:
+        m = build_model(self.model.cfg)
+        sd = self.model.state_dict()
+        sd.update({n: v.detach().cpu() for n, v in self.ema.items()})
+        m.load_state_dict(sd)
+        return m
+
+    def save(self, data_state: dict | None = None, tag: str = "last") -> Path:
+        """``DIR/tag/``: model.safetensors (raw), ema.safetensors (EMA; what
+        export uses), optim.safetensors (Adam moments), state.json (step,
+        RNG, data sampler, configs). Written to a temp dir, then renamed."""
+        from safetensors.torch import save_file
+
+        if self.rank != 0:
+            return self.out / tag
+        d = self.out / tag
+        tmp = self.out / f".{tag}.tmp"
+        if tmp.exists():
+            for f in tmp.iterdir():
+                f.unlink()
+        tmp.mkdir(parents=True, exist_ok=True)
+        extra = {"step": self.step, "stage": self.tc.stage}
+        save_checkpoint(self.model, tmp / "model.safetensors", extra=extra)
+        save_checkpoint(self.ema_model(), tmp / "ema.safetensors", extra={**extra, "ema": self.tc.ema})
+        opt_t, opt_meta = {}, {"param_groups": [], "state": {}}
+        sd = self.opt.state_dict()
+        for gi, g in enumerate(sd["param_groups"]):
+            opt_meta["param_groups"].append({k: v for k, v in g.items()})
+        for pid, st in sd["state"].items():
+            opt_meta["state"][str(pid)] = {}
+            for k, v in st.items():
+                if torch.is_tensor(v):
+                    opt_t[f"{pid}.{k}"] = v.detach().cpu().contiguous()
+                else:
+                    opt_meta["state"][str(pid)][k] = v
+        opt_t["torch_rng"] = torch.get_rng_state()
+        save_file(opt_t, str(tmp / "optim.safetensors"))
+        state = {
+            "step": self.step,
+            "train_config": asdict(self.tc),
+            "model_config": self.model.cfg.to_dict(),
+            "optimizer": opt_meta,
+            "data": data_state or {},
+            "groups": self.group_names,
+        }
+        (tmp / "state.json").write_text(json.dumps(state, indent=1))
+        if d.exists():
+            old = self.out / f".{tag}.old"
+            if old.exists():
+                for f in old.iterdir():
+                    f.unlink()
+                old.rmdir()
+            d.rename(old)
+        tmp.rename(d)
+        return d
+
+    def load(self, ckpt_dir: str | Path) -> dict:
+        from safetensors.torch import load_file
+
+        d = Path(ckpt_dir)
+        state = json.loads((d / "state.json").read_text())
+        model, _ = load_checkpoint(d / "model.safetensors")
+        self.model.load_state_dict(model.state_dict())
+        ema, _ = load_checkpoint(d / "ema.safetensors")
+        self.ema = {n: p.detach().clone().to(self.device) for n, p in ema.named_parameters()}
+        t = load_file(str(d / "optim.safetensors"))
+        sd = {"param_groups": state["optimizer"]["param_groups"], "state": {}}
+        for pid, meta in state["optimizer"]["state"].items():
+            st = dict(meta)
+            for k in list(t):
+                if k.startswith(f"{pid}."):
+                    st[k.split(".", 1)[1]] = t[k]
+            sd["state"][int(pid)] = st
+        self.opt.load_state_dict(sd)
+        torch.set_rng_state(t["torch_rng"])
+        self.step = state["step"]
+        return state.get("data", {})
+
+
+class _DDPModelView:
+    """Looks like the model for compute_losses, but runs forward through the
+    DDP wrapper (its hooks must see the forward to all-reduce gradients)."""
+
+    def __init__(self, ddp):
+        self._ddp = ddp
+        self.cfg = ddp.module.cfg
+
+    def forward_sequence(self, images, refine=True):
+        return self._ddp(images, refine=refine)
+
+
+def make_model(cfg: ModelConfig, init: str | None, init_pi3: str | None, seed: int) -> tuple[ABotRecon, dict]:
+    if init:
+        p = Path(init)
+        model, extra = load_checkpoint(p / "ema.safetensors" if p.is_dir() else p)
+        return model, {"init": str(init), **extra}
+    model = build_model(cfg, seed=seed)
+    info = {}
+    if init_pi3:
+        info["pi3"] = load_pi3(model, init_pi3).summary()
+    return model, info
+
+
+def fit(
+    model: ABotRecon,
+    tc: TrainConfig,
+    data,
+    out_dir: str | Path,
+    resume: bool = True,
+    progress: bool = True,
+    device: str = "cpu",
+) -> Trainer:
+    """Train for ``tc.steps`` steps (resuming from ``out_dir/last`` when there);
+    ``data.next_clip()`` supplies clips. Metrics go to ``out_dir/metrics.jsonl``."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    tr = Trainer(model, tc, out, device=device)
+    if resume and (out / "last" / "state.json").is_file():
+        ds = tr.load(out / "last")
+        if hasattr(data, "load_state") and ds:
+            data.load_state(ds)
+        log.info("resumed at step %d", tr.step)
+    bar = None
+    if progress and tr.rank == 0:
+        try:
+            from tqdm import tqdm
+
+            bar = tqdm(total=tc.steps, initial=tr.step, desc=f"train stage {tc.stage}", unit="step")
+        except ImportError:
+            bar = None
+    t0 = time.perf_counter()
+    with open(out / "metrics.jsonl", "a") as mlog:
+        while tr.step < tc.steps:
+            logs = tr.train_step([data.next_clip() for _ in range(tc.batch)])
+            logs["elapsed_s"] = round(time.perf_counter() - t0, 1)
+            if tr.rank == 0 and (tr.step % tc.log_every == 0 or tr.step == tc.steps):
+                mlog.write(json.dumps(logs) + "\n")
+                mlog.flush()
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(loss=f"{logs['loss']:.3f}", rot=f"{logs['pose_rot_deg']:.2f}", refresh=False)
+            if tr.step % tc.ckpt_every == 0 or tr.step == tc.steps:
+                tr.save(data.state() if hasattr(data, "state") else None)
+    if bar is not None:
+        bar.close()
+    return tr

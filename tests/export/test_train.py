@@ -1,0 +1,218 @@
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+import torch
+from abot_export.config import get_config
+from abot_export.geometry import make_T, so3_exp
+from abot_export.model import build_model
+from abot_export.train import losses as L
+from abot_export.train.data import SimClips, collate, sample_clip
+from abot_export.train.trainer import TrainConfig, Trainer, trainable
+
+CFG = get_config("tiny").with_(window=4)
+
+
+def _rand_T(g, n, scale=0.2):
+    w = torch.randn(n, 3, generator=g, dtype=torch.float64) * scale
+    t = torch.randn(n, 3, generator=g, dtype=torch.float64) * scale
+    return make_T(so3_exp(w), t)
+
+
+def test_exact_chain_has_zero_pose_loss():
+    g = torch.Generator().manual_seed(0)
+    rel = _rand_T(g, 7)[None]  # [1, 7, 4, 4]
+    world = [torch.eye(4, dtype=torch.float64)]
+    for k in range(7):
+        world.append(world[-1] @ rel[0, k])
+    T_world = torch.stack(world)[None]
+    res = L.pose_loss(rel, T_world, K=4)
+    assert res["pose"].item() < 1e-6, res
+
+
+def test_composed_pairs_match_explicit_products():
+    g = torch.Generator().manual_seed(1)
+    rel = _rand_T(g, 6)[None]
+    T, i, j = L.compose_pairs(rel, K=4)
+    assert len(i) == sum(min(3, 6 - a) for a in range(6))  # pairs with gap <= K-1
+    for n in range(len(i)):
+        want = torch.eye(4, dtype=torch.float64)
+        for k in range(int(i[n]), int(j[n])):
+            want = want @ rel[0, k]
+        assert torch.allclose(T[0, n], want, atol=1e-12)
+
+
+def test_known_rotation_error_gives_known_geodesic():
+    world = torch.eye(4, dtype=torch.float64).repeat(1, 2, 1, 1)
+    err = make_T(so3_exp(torch.tensor([[0.0, 0.0, 0.1]], dtype=torch.float64)), torch.zeros(1, 3, dtype=torch.float64))
+    res = L.pose_loss(err[None], world, K=2, w_trans=0.0)
+    assert abs(res["pose"].item() - 0.1) < 1e-6
+    assert abs(res["pose_rot_deg"].item() - np.degrees(0.1)) < 1e-4
+
+
+def test_gap_weights_mean_one_and_grow_with_gap():
+    i, j = L.pair_index(20, 12)
+    w = L.gap_weights(j - i, 0.5)
+    assert abs(w.mean().item() - 1) < 1e-6
+    gaps = (j - i).float()
+    assert torch.allclose(w / w[gaps == 1][0], gaps**0.5, atol=1e-5)
+    with pytest.raises(ValueError):
+        L.gap_weights(j - i, 1.5)
+
+
+def test_normals_and_points_from_depth():
+    depth = torch.full((1, 1, 6, 8), 2.0)
+    K = torch.tensor([[[[10.0, 0, 4], [0, 10.0, 3], [0, 0, 1]]]])
+    pts = L.points_from_depth(depth, K)
+    assert torch.allclose(pts[..., 2], depth)
+    n = L.normals(pts)
+    assert torch.allclose(n[..., 2].abs(), torch.ones_like(n[..., 2]), atol=1e-5)  # a fronto-parallel plane
+    valid = torch.ones_like(depth)
+    assert L.point_loss(pts, pts, valid) == 0 and L.normal_loss(pts, pts, valid) < 1e-6
+
+
+def test_samplers():
+    rng = np.random.default_rng(0)
+    fwd = sample_clip(100, 10, "forward", (2, 4), rng)
+    assert len(set(np.diff(fwd))) == 1 and 2 <= np.diff(fwd)[0] <= 4 and max(fwd) < 100
+    ad = sample_clip(20, 10, "adaptive", (1, 8), rng)  # bound shrinks to fit
+    assert np.all(np.diff(ad) > 0) and max(ad) < 20
+    ad2 = sample_clip(200, 10, "adaptive", (1, 8), rng, per_step=True)
+    assert np.all(np.diff(ad2) >= 1) and np.all(np.diff(ad2) <= 8)
+    fb = sample_clip(10, 40, "foldback", (1, 3), rng)  # long clip from a short sequence
+    assert len(fb) == 40 and min(fb) >= 0 and max(fb) <= 9
+    assert np.all(np.abs(np.diff(fb)) <= 3) and np.any(np.diff(fb) > 0) and np.any(np.diff(fb) < 0)
+    with pytest.raises(ValueError, match="foldback"):
+        sample_clip(10, 40, "forward", (1, 3), rng)
+
+
+@pytest.fixture(scope="module")
+def clips():
+    data = SimClips(CFG.img_w, CFG.img_h, clip_len=5, seed_base=50, seqs_live=2, frames_per_seq=40)
+    return [data.next_clip() for _ in range(2)]
+
+
+def test_one_step_decreases_loss_on_fixed_batch(tmp_path, clips):
+    from abot_export.train.trainer import compute_losses
+
+    torch.manual_seed(0)
+    model = build_model(CFG, seed=0)
+    tc = TrainConfig(stage="I", steps=10, lr=1e-3, warmup=1)
+    tr = Trainer(model, tc, tmp_path)
+    with torch.no_grad():
+        before = compute_losses(model, clips[0], tc)["loss"].item()
+    for _ in range(3):
+        tr.train_step([clips[0]])
+    with torch.no_grad():
+        after = compute_losses(model, clips[0], tc)["loss"].item()
+    assert after < before
+
+
+def test_resume_reproduces_next_step_bit_exactly(tmp_path, clips):
+    tc = TrainConfig(stage="II", steps=10, lr=1e-3, warmup=1)
+    torch.manual_seed(0)
+    a = Trainer(build_model(CFG, seed=0), tc, tmp_path / "a")
+    a.train_step([clips[0]])
+    a.save({"note": "x"})
+    a.train_step([clips[1]])
+    b = Trainer(build_model(CFG, seed=123), tc, tmp_path / "b")
+    assert b.load(tmp_path / "a" / "last") == {"note": "x"}
+    b.train_step([clips[1]])
+    for (n, p), (_, q) in zip(a.model.named_parameters(), b.model.named_parameters(), strict=True):
+        assert torch.equal(p, q), n
+    for n in a.ema:
+        assert torch.equal(a.ema[n], b.ema[n]), n
+
+
+def test_stage_three_changes_only_the_conf_branch(tmp_path, clips):
+    model = build_model(CFG, seed=0)
+    before = {n: p.detach().clone() for n, p in model.named_parameters()}
+    tr = Trainer(model, TrainConfig(stage="III", steps=5, lr=1e-3, warmup=1), tmp_path)
+    tr.train_step([clips[0]])
+    changed = {n for n, p in model.named_parameters() if not torch.equal(p, before[n])}
+    assert changed and all(n.startswith(("conf_decoder.", "conf_head.")) for n in changed)
+    groups = trainable(build_model(CFG), "II")
+    assert set(groups) == {"main", "refiner"}
+
+
+def test_two_process_ddp_equals_single_process_doubled_batch(tmp_path, clips):
+    batch = tmp_path / "clips.pt"
+    torch.save(clips, batch)
+    script = tmp_path / "ddp.py"
+    script.write_text(
+        textwrap.dedent(f"""
+        import os, sys, torch, torch.distributed as dist
+        from abot_export.config import get_config
+        from abot_export.model import build_model
+        from abot_export.train.trainer import TrainConfig, Trainer
+        from safetensors.torch import save_file
+        cfg = get_config("tiny").with_(window=4)
+        clips = torch.load({str(batch)!r}, weights_only=False)
+        tc = TrainConfig(stage="II", steps=5, lr=1e-3, warmup=1)
+        if os.environ.get("WORLD_SIZE", "1") != "1":
+            dist.init_process_group("gloo")
+            rank = dist.get_rank()
+            tr = Trainer(build_model(cfg, seed=0), tc, sys.argv[1])
+            tr.train_step([clips[rank]])
+            if rank == 0:
+                save_file({{k: v.contiguous() for k, v in tr.model.state_dict().items()}}, sys.argv[2])
+            dist.destroy_process_group()
+        else:
+            tr = Trainer(build_model(cfg, seed=0), tc, sys.argv[1])
+            tr.train_step(clips)
+            save_file({{k: v.contiguous() for k, v in tr.model.state_dict().items()}}, sys.argv[2])
+    """)
+    )
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--nproc-per-node=2",
+            "--master-port=29533",
+            str(script),
+            str(tmp_path / "d"),
+            str(tmp_path / "ddp.safetensors"),
+        ],
+        check=True,
+        env=env,
+        capture_output=True,
+    )
+    subprocess.run(
+        [sys.executable, str(script), str(tmp_path / "s"), str(tmp_path / "single.safetensors")],
+        check=True,
+        env=env,
+        capture_output=True,
+    )
+    from safetensors.torch import load_file
+
+    a, b = load_file(str(tmp_path / "ddp.safetensors")), load_file(str(tmp_path / "single.safetensors"))
+    worst = max((a[k] - b[k]).abs().max().item() for k in a)
+    assert worst < 1e-6, worst
+    init = build_model(CFG, seed=0).state_dict()
+    assert any(not torch.equal(a[k], init[k]) for k in a)  # the step did something
+
+
+def test_training_checkpoint_exports_and_verifies(tmp_path, clips):
+    from abot_edge.cli import main
+
+    tr = Trainer(build_model(CFG, seed=0), TrainConfig(stage="II", steps=5, lr=1e-3, warmup=1), tmp_path / "t")
+    tr.train_step([clips[0]])
+    d = tr.save()
+    pkg = tmp_path / "pkg"
+    assert main(["export", "--checkpoint", str(d / "ema.safetensors"), "--out", str(pkg)]) == 0
+    m = json.loads((pkg / "manifest.json").read_text())
+    assert m["source"]["kind"] == "checkpoint" and len(m["source"]["sha256"]) == 64
+    assert main(["verify", str(pkg), "--frames", "10", "--checkpoint", str(d / "ema.safetensors")]) == 0
+
+
+def test_collate_shapes(clips):
+    c = clips[0]
+    assert c["images"].shape == (1, 5, 3, CFG.img_h, CFG.img_w) and c["images"].max() <= 1
+    assert c["depth"].shape == (1, 5, CFG.img_h, CFG.img_w) and c["T_world_cam"].dtype == torch.float64
+    assert collate  # re-exported for dataset authors
