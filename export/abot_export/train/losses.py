@@ -75,7 +75,7 @@ def pose_loss(
     w_rot: float = 1.0,
     adjacent_only: bool = False,
 ) -> dict[str, torch.Tensor]:
-    """Multi-gap composed pose loss (Pi3's terms per pair: Huber on the
+    """Multi-gap composed pose loss (Pi3's terms per pair: smooth-L1 on the
     translation, geodesic angle in rad on the rotation; rotation weighted by
     alpha_ij). ``adjacent_only`` gives the ablation's adjacent-pair loss."""
     Kp = 2 if adjacent_only else K
@@ -83,8 +83,9 @@ def pose_loss(
     T_gt = gt_pairs(T_world_gt.to(T_pred.dtype), i, j)
     alpha = gap_weights((j - i).to(T_pred.device), gamma) if not adjacent_only else torch.ones(len(i))
     alpha = alpha.to(T_pred.device)
-    # delta small against per-frame motion (~0.01-0.1 of the mean depth): the L1 regime
-    l_t = F.huber_loss(T_pred[..., :3, 3], T_gt[..., :3, 3], reduction="none", delta=0.005).sum(-1)  # [B, n]
+    # smooth-L1 with beta small against per-frame motion (~0.01-0.1 of the mean depth):
+    # the L1 regime, unscaled (huber_loss would multiply it by delta)
+    l_t = F.smooth_l1_loss(T_pred[..., :3, 3], T_gt[..., :3, 3], reduction="none", beta=0.005).sum(-1)  # [B, n]
     l_r = geodesic_angle(T_pred[..., :3, :3], T_gt[..., :3, :3])  # [B, n]
     loss = (w_trans * l_t + alpha * w_rot * l_r).mean()
     return {"pose": loss, "pose_trans": l_t.mean().detach(), "pose_rot_deg": torch.rad2deg(l_r).mean().detach()}

@@ -185,8 +185,8 @@ class Trainer:
         save_checkpoint(self.ema_model(), tmp / "ema.safetensors", extra={**extra, "ema": self.tc.ema})
         opt_t, opt_meta = {}, {"param_groups": [], "state": {}}
         sd = self.opt.state_dict()
-        for gi, g in enumerate(sd["param_groups"]):
-            opt_meta["param_groups"].append({k: v for k, v in g.items()})
+        for g in sd["param_groups"]:
+            opt_meta["param_groups"].append(dict(g))
         for pid, st in sd["state"].items():
             opt_meta["state"][str(pid)] = {}
             for k, v in st.items():
