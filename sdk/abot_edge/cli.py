@@ -336,6 +336,44 @@ def cmd_train(args) -> int:
     return 0
 
 
+def cmd_eval(args) -> int:
+    from .metrics import evaluate
+    from .plot import plot_trajectories
+    from .trajectory import read_trajectory
+
+    t_gt, T_gt = read_trajectory(args.gt, args.gt_format)
+    t_est, T_est = read_trajectory(args.pred, args.pred_format)
+    by_stamp = not ("kitti" in (args.gt_format, args.pred_format) or _is_kitti(args.gt) or _is_kitti(args.pred))
+    res = evaluate(
+        t_gt,
+        T_gt,
+        t_est,
+        T_est,
+        args.align,
+        deltas=tuple(args.deltas),
+        max_diff=args.max_diff,
+        associate_stamps=by_stamp,
+    )
+    series = res.pop("_series")
+    if args.plot:
+        plot_trajectories(
+            args.plot,
+            series["gt"][:, :3, 3],
+            series["aligned"][:, :3, 3],
+            series["ate"],
+            title=f"ATE {res['ate_rmse']:.4g} ({args.align})",
+        )
+        res["plot"] = args.plot
+    print(json.dumps(res, indent=2))
+    return 0
+
+
+def _is_kitti(path) -> bool:
+    from .trajectory import _rows
+
+    return not str(path).endswith(".csv") and len(_rows(Path(path))[0]) == 12
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="abot-edge", description="Streaming ABot-Recon on onnxruntime")
     p.add_argument("-v", "--verbose", action="store_true")
@@ -398,6 +436,17 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--adjacent-only", action="store_true", help="ablation: adjacent-pair pose loss only")
     t.add_argument("--cpu-bf16", action="store_true")
     t.set_defaults(fn=cmd_train)
+
+    ev = sub.add_parser("eval", help="ATE / RPE of a trajectory against ground truth")
+    ev.add_argument("--pred", required=True)
+    ev.add_argument("--gt", required=True)
+    ev.add_argument("--align", default="sim3", choices=["sim3", "se3", "none"])
+    ev.add_argument("--plot", default=None, help="PNG: aligned top view over the ground truth + error curve")
+    ev.add_argument("--pred-format", default="auto", choices=["auto", "tum", "kitti", "euroc"])
+    ev.add_argument("--gt-format", default="auto", choices=["auto", "tum", "kitti", "euroc"])
+    ev.add_argument("--max-diff", type=float, default=0.01, help="timestamp association tolerance (s)")
+    ev.add_argument("--deltas", type=int, nargs="+", default=[1, 5, 10], help="RPE frame gaps")
+    ev.set_defaults(fn=cmd_eval)
 
     d = sub.add_parser("demo", help="export -> verify -> stream, end to end on this machine")
     d.add_argument("--out", default="out/demo")
