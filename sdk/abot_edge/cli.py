@@ -92,6 +92,16 @@ def run_stream(args) -> dict:
     vmap = None if args.pose_only else VoxelMap(voxel_size=args.voxel, conf_threshold=args.conf)
     traj = TrajectoryWriter(out / "trajectory_tum.txt", out / "trajectory_kitti.txt")
     source = open_source(args.source)
+    max_frames = getattr(args, "max_frames", None)
+    if hasattr(source, "gt") and max_frames is not None and hasattr(source, "n_frames"):
+        source.n_frames = min(source.n_frames, max_frames * args.stride)  # render only what is used
+    gt_writer = TrajectoryWriter(out / "groundtruth_tum.txt") if hasattr(source, "gt") else None
+    sink = None
+    if getattr(args, "serial", None):
+        from abot_devices.serial_link import SerialOdometrySink
+
+        port, baud = _port_baud(args.serial)
+        sink = SerialOdometrySink(port, baud, fmt=args.serial_format)
     status, error = "completed", None
     t0 = time.perf_counter()
     progress = _Progress(args.max_frames, "abot-edge run")
@@ -111,6 +121,10 @@ def run_stream(args) -> dict:
                     log.warning("frame %d skipped: %s", frame.index, e)
                     continue
                 traj.write(res.T_world_cam, res.timestamp)
+                if gt_writer is not None:
+                    gt_writer.write(source.gt(frame.index)["T_world_cam"], res.timestamp)
+                if sink is not None:
+                    sink.put(res, None if res.conf is None else float(res.conf.mean()))
                 if vmap is not None and res.points_world is not None:
                     vmap.insert(res.points_world, res.conf, res.image)
                 if args.npz:
@@ -123,6 +137,10 @@ def run_stream(args) -> dict:
     finally:
         progress.close()
         traj.close()
+        if gt_writer is not None:
+            gt_writer.close()
+        if sink is not None:
+            sink.close()
         elapsed = time.perf_counter() - t0
         if vmap is not None and len(vmap):
             pts, cols = vmap.points()
@@ -141,13 +159,79 @@ def run_stream(args) -> dict:
             "latency_ms": rec.graph_latency_ms(),
             "peak_rss_mb": _peak_rss_mb(),
             "map_points": len(vmap) if vmap is not None else 0,
+            "serial": sink.stats if sink is not None else None,
             "outputs": sorted(p.name for p in out.iterdir()),
             "final_position": np.asarray(rec.chain.T_world_cur[:3, 3]).tolist(),
         }
+        if gt_writer is not None and gt_writer.n >= 3:
+            summary["eval"] = _eval_against_gt(out)
         tmp = out / "summary.json.tmp"
         tmp.write_text(json.dumps(summary, indent=2) + "\n")
         tmp.replace(out / "summary.json")
     return summary
+
+
+def _port_baud(spec: str) -> tuple[str, int]:
+    """``/dev/ttyUSB0:921600`` -> (port, 921600); ``loop://`` -> (loop://, 115200)."""
+    head, _, tail = spec.rpartition(":")
+    if head and tail.isdigit():
+        return head, int(tail)
+    return spec, 115200
+
+
+def cmd_serial_listen(args) -> int:
+    from abot_devices.serial_link import listen
+
+    port, baud = _port_baud(args.port)
+    for f in listen(port, baud, max_frames=args.max_frames, timeout_s=args.timeout):
+        print(
+            json.dumps(
+                {
+                    "seq": f.sequence,
+                    "t_ns": f.t_ns,
+                    "position": f.position,
+                    "quat_xyzw": f.quat_xyzw,
+                    "flags": f.flags,
+                    "quality": f.quality,
+                }
+            ),
+            flush=True,
+        )
+    return 0
+
+
+def _eval_against_gt(out: Path) -> dict:
+    """ATE/RPE of the run against the simulator's ground truth, plus the
+    constant-velocity baseline (the first true step repeated) for scale."""
+    import numpy as np
+
+    from .metrics import evaluate
+    from .plot import plot_trajectories
+    from .trajectory import read_tum
+
+    t_gt, T_gt = read_tum(out / "groundtruth_tum.txt")
+    t_est, T_est = read_tum(out / "trajectory_tum.txt")
+    res = evaluate(t_gt, T_gt, t_est, T_est, "sim3", deltas=(1, 5), max_diff=1e-3)
+    series = res.pop("_series")
+    step = np.linalg.inv(T_gt[0]) @ T_gt[1]
+    cv = [T_gt[0]]
+    for _ in range(len(T_gt) - 1):
+        cv.append(cv[-1] @ step)
+    base = evaluate(t_gt, T_gt, t_gt, np.stack(cv), "sim3", deltas=(1, 5), max_diff=1e-3)
+    base.pop("_series")
+    plot_trajectories(
+        out / "trajectory.png",
+        series["gt"][:, :3, 3],
+        series["aligned"][:, :3, 3],
+        series["ate"],
+        title=f"ATE {res['ate_rmse']:.3g} m (sim3)",
+    )
+    keep = ("n_poses", "ate_rmse", "rpe_t", "rpe_r", "scale")
+    return {
+        "model": {k: res[k] for k in keep},
+        "constant_velocity": {k: base[k] for k in keep},
+        "plot": str(out / "trajectory.png"),
+    }
 
 
 def cmd_run(args) -> int:
@@ -222,45 +306,48 @@ def cmd_model_info(args) -> int:
     return 0
 
 
+DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "models" / "default"
+
+
 def cmd_demo(args) -> int:
-    """End-to-end on this machine: export a tiny package (random weights
-    until a trained default model ships), verify it against PyTorch, then
-    stream a video through the SDK."""
+    """The README's main job: a model package streams a simulated sequence
+    with ground truth; prints ATE against it and writes a trajectory PNG.
+    Uses models/default when a trained package ships there; otherwise exports
+    the tiny model with random weights (and says so)."""
     out = Path(args.out)
-    model_dir = out / "model_tiny_random"
-    if not (model_dir / "manifest.json").is_file():
-        print(f"[1/3] exporting the tiny model (random weights, seed 0) to {model_dir}", file=sys.stderr)
-        cmd_export(
-            argparse.Namespace(
-                checkpoint=None,
-                random_init=True,
-                config="tiny",
-                seed=0,
-                height=None,
-                width=None,
-                precision="fp32",
-                out=str(model_dir),
+    model_dir = Path(args.model) if args.model else DEFAULT_MODEL
+    trained = (model_dir / "manifest.json").is_file()
+    if not trained:
+        model_dir = out / "model_tiny_random"
+        if not (model_dir / "manifest.json").is_file():
+            print(
+                f"[demo] no trained package in {DEFAULT_MODEL}; exporting the tiny model with random weights "
+                f"(seed 0) to {model_dir}",
+                file=sys.stderr,
             )
-        )
-    print("[2/3] verifying the ONNX package against the PyTorch reference", file=sys.stderr)
-    _need_export()
-    from abot_export.verify import synthetic_frames, verify_package
+            cmd_export(
+                argparse.Namespace(
+                    checkpoint=None,
+                    random_init=True,
+                    config="tiny",
+                    seed=0,
+                    height=None,
+                    width=None,
+                    precision="fp32",
+                    out=str(model_dir),
+                )
+            )
+        print("[demo] verifying the ONNX package against the PyTorch reference", file=sys.stderr)
+        _need_export()
+        from abot_export.verify import verify_package
 
-    report = verify_package(model_dir, frames=36)
-    print(json.dumps({"verify_ok": report["ok"], "max_abs_error": report["max_abs_error"]}, indent=2))
-    source = args.source
-    if source is None:
-        import cv2
-
-        frames = synthetic_frames(args.max_frames, 280, 504, seed=1)
-        src_dir = out / "synthetic_frames"
-        src_dir.mkdir(parents=True, exist_ok=True)
-        for i, f in enumerate(frames):
-            cv2.imwrite(str(src_dir / f"{i:05d}.png"), f[..., ::-1])
-        source = str(src_dir)
-    print(f"[3/3] streaming {source} through the SDK", file=sys.stderr)
+        report = verify_package(model_dir, frames=36)
+        print(json.dumps({"verify_ok": report["ok"], "max_abs_error": report["max_abs_error"]}, indent=2))
+        if not report["ok"]:
+            return 1
+    print(f"[demo] streaming {args.source} ({args.max_frames} frames) through the SDK", file=sys.stderr)
     ns = argparse.Namespace(
-        source=source,
+        source=args.source,
         model=str(model_dir),
         out=str(out / "run"),
         provider="cpu",
@@ -276,12 +363,20 @@ def cmd_demo(args) -> int:
     )
     summary = run_stream(ns)
     print(json.dumps(summary, indent=2))
-    print(
-        "NOTE: the model has random weights (no trained default model ships yet): poses and points are "
-        "not meaningful; the run shows the pipeline export -> verify -> stream works end to end.",
-        file=sys.stderr,
-    )
-    return 0 if report["ok"] and summary["status"] == "completed" else 1
+    ev = summary.get("eval")
+    if ev:
+        print(
+            f"[demo] ATE (Sim(3)-aligned) {ev['model']['ate_rmse']:.4f} m over {ev['model']['n_poses']} frames; "
+            f"constant-velocity baseline {ev['constant_velocity']['ate_rmse']:.4f} m; plot: {ev['plot']}",
+            file=sys.stderr,
+        )
+    if not trained:
+        print(
+            "[demo] NOTE: random weights (no trained default model ships yet): the figures show the pipeline "
+            "export -> verify -> stream -> evaluate working, not the model's accuracy.",
+            file=sys.stderr,
+        )
+    return 0 if summary["status"] == "completed" else 1
 
 
 def cmd_train(args) -> int:
@@ -336,6 +431,77 @@ def cmd_train(args) -> int:
     return 0
 
 
+def cmd_sim(args) -> int:
+    from abot_devices.sim import REAL, SCENES
+
+    if args.list:
+        print(
+            json.dumps(
+                {
+                    "scenes": {k: {"default_trajectory": v[1], "revisits": k == "loop"} for k, v in SCENES.items()},
+                    "trajectories": ["drive", "handheld", "quadruped", "orbit", *[f"real:{r}" for r in REAL]],
+                    "spec": "sim | sim:SCENE | sim:SCENE:TRAJECTORY (e.g. sim:room:real:fr2_desk)",
+                },
+                indent=2,
+            )
+        )
+    return 0
+
+
+def cmd_record(args) -> int:
+    """Raw frames and their timestamps into a folder the folder source replays."""
+    import cv2
+    from abot_devices import open_source
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    src = open_source(args.source)
+    if hasattr(src, "n_frames") and args.max_frames:
+        src.n_frames = min(src.n_frames, args.max_frames)
+    n, status = 0, "completed"
+    _sigterm_to_interrupt()
+    progress = _Progress(args.max_frames, "abot-edge record")
+    with open(out / "timestamps.txt", "a", buffering=1) as ts:
+        ts.write("# file t_ns\n")
+        try:
+            with src:
+                for frame in src:
+                    if args.max_frames is not None and n >= args.max_frames:
+                        break
+                    name = f"{frame.index:06d}.png"
+                    cv2.imwrite(str(out / name), cv2.cvtColor(frame.image, cv2.COLOR_RGB2BGR))
+                    ts.write(f"{name} {frame.t_ns}\n")
+                    n += 1
+                    progress.update()
+        except KeyboardInterrupt:
+            status = "interrupted"
+        finally:
+            progress.close()
+    print(json.dumps({"out": str(out), "frames": n, "status": status, "source_stats": getattr(src, "stats", {})}))
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from .bench import run_bench
+
+    res = run_bench(
+        args.model,
+        frames=args.frames,
+        pose_only=args.pose_only,
+        provider=args.provider,
+        threads=args.threads,
+        warmup=args.warmup,
+        torch_frames=args.torch_frames,
+        heap=args.heap,
+        with_torch=not args.no_torch,
+    )
+    text = json.dumps(res, indent=2)
+    if args.out:
+        Path(args.out).write_text(text + "\n")
+    print(text)
+    return 0
+
+
 def cmd_eval(args) -> int:
     from .metrics import evaluate
     from .plot import plot_trajectories
@@ -380,7 +546,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="cmd", required=True)
 
     r = sub.add_parser("run", help="stream a video / folder / webcam through a model package")
-    r.add_argument("source", help="file.mp4 | dir/ | webcam:N | rtsp://...")
+    r.add_argument("source", help="file.mp4 | dir/ | webcam:N | rtsp://... | sim[:SCENE[:TRAJ]]")
     r.add_argument("--model", required=True, help="model package directory")
     r.add_argument("--out", required=True, help="output directory")
     r.add_argument("--provider", default="cpu", help="cpu | cuda | tensorrt | migraphx | rocm")
@@ -393,6 +559,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--voxel", type=float, default=0.05, help="map voxel size (model units)")
     r.add_argument("--conf", type=float, default=0.1, help="map confidence threshold (sigmoid)")
     r.add_argument("--npz", action="store_true", help="also write frames/NNNNNN.npz per frame")
+    r.add_argument("--serial", default=None, help="stream poses out: PORT[:BAUD] (e.g. /dev/ttyUSB0:921600)")
+    r.add_argument("--serial-format", default="abot", choices=["abot", "mavlink"])
     r.set_defaults(fn=cmd_run)
 
     e = sub.add_parser("export", help="export a model package (needs the export extra)")
@@ -437,6 +605,35 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--cpu-bf16", action="store_true")
     t.set_defaults(fn=cmd_train)
 
+    sl = sub.add_parser("serial-listen", help="decode abot odometry frames from a port (robot-side reference)")
+    sl.add_argument("port", help="PORT[:BAUD]")
+    sl.add_argument("--max-frames", type=int, default=None)
+    sl.add_argument("--timeout", type=float, default=None, help="stop after this many seconds")
+    sl.set_defaults(fn=cmd_serial_listen)
+
+    sm = sub.add_parser("sim", help="the simulated camera's scenes and trajectories")
+    sm.add_argument("--list", action="store_true")
+    sm.set_defaults(fn=cmd_sim)
+
+    rc = sub.add_parser("record", help="capture raw frames + timestamps from any source into a folder")
+    rc.add_argument("source")
+    rc.add_argument("--out", required=True)
+    rc.add_argument("--max-frames", type=int, default=None)
+    rc.set_defaults(fn=cmd_record)
+
+    b = sub.add_parser("bench", help="FPS / latency / memory with the paper's protocol, vs torch and no-cache")
+    b.add_argument("--model", required=True)
+    b.add_argument("--frames", type=int, default=300)
+    b.add_argument("--warmup", type=int, default=64)
+    b.add_argument("--pose-only", action="store_true")
+    b.add_argument("--provider", default="cpu")
+    b.add_argument("--threads", type=int, default=None)
+    b.add_argument("--torch-frames", type=int, default=100, help="frames for the torch and no-cache baselines")
+    b.add_argument("--no-torch", action="store_true", help="skip the torch baselines")
+    b.add_argument("--heap", action="store_true", help="also track the Python heap (tracemalloc; slower)")
+    b.add_argument("--out", default=None, help="also write the JSON here")
+    b.set_defaults(fn=cmd_bench)
+
     ev = sub.add_parser("eval", help="ATE / RPE of a trajectory against ground truth")
     ev.add_argument("--pred", required=True)
     ev.add_argument("--gt", required=True)
@@ -450,8 +647,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     d = sub.add_parser("demo", help="export -> verify -> stream, end to end on this machine")
     d.add_argument("--out", default="out/demo")
-    d.add_argument("--source", default=None, help="video or folder (default: a generated sequence)")
-    d.add_argument("--max-frames", type=int, default=60)
+    d.add_argument("--model", default=None, help="model package (default: models/default)")
+    d.add_argument("--source", default="sim:room", help="sim[:SCENE[:TRAJ]], a video or a folder")
+    d.add_argument("--max-frames", type=int, default=150)
     d.set_defaults(fn=cmd_demo)
     return p
 

@@ -1,0 +1,162 @@
+"""``abot-edge bench``: the paper's runtime protocol on a model package.
+
+Frames are generated (or read) and converted to the package resolution
+before timing; 64 untimed warm-up frames; reset; one timed pass. Memory is
+the process RSS (CPU) sampled along the stream; with ``heap=True`` also the
+Python heap (tracemalloc) at the same checkpoints. In the same run and on the
+same frames: the PyTorch reference ``step`` (eager) and a no-cache baseline
+that recomputes the whole K-frame window for every frame, when torch and the
+export extra are installed.
+"""
+
+from __future__ import annotations
+
+import gc
+import os
+import time
+
+import numpy as np
+
+from .reconstructor import StreamingReconstructor
+
+
+def rss_mb() -> float:
+    try:
+        with open(f"/proc/{os.getpid()}/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+    except OSError:  # not Linux: peak instead of current
+        import resource
+
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def gemm_gflops(n: int = 1024, reps: int = 8) -> float:
+    """This machine's measured fp32 GEMM rate (numpy's BLAS, its threads)."""
+    a = np.random.default_rng(0).random((n, n), dtype=np.float32)
+    b = a.T.copy()
+    a @ b
+    t = time.perf_counter()
+    for _ in range(reps):
+        a @ b
+    return 2 * n**3 * reps / (time.perf_counter() - t) / 1e9
+
+
+def make_frames(n: int, H: int, W: int, seed: int = 0) -> np.ndarray:
+    """A moving smooth texture at the package resolution, uint8 ``[n, H, W, 3]``."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    big = cv2.GaussianBlur(rng.random((H * 2, W * 2, 3)).astype(np.float32), (0, 0), 3)
+    big = ((big - big.min()) / np.ptp(big) * 255).astype(np.uint8)
+    out = np.empty((n, H, W, 3), np.uint8)
+    for i in range(n):
+        dy = int((H / 2) * (1 + np.sin(i / 23)) / 2)
+        dx = int((W / 2) * (1 + np.sin(i / 37)) / 2)
+        out[i] = big[dy : dy + H, dx : dx + W]
+    return out
+
+
+def _torch_rates(model_dir, frames: np.ndarray, threads: int | None, K: int) -> dict:
+    try:
+        import torch
+        from abot_export.verify import reference_for
+    except ImportError:
+        return {"torch_fps": None, "nocache_fps": None, "torch_note": "torch / export extra not installed"}
+    from .package import load_package
+
+    if threads:
+        torch.set_num_threads(threads)
+    model = reference_for(load_package(model_dir))
+    x = torch.from_numpy(frames).permute(0, 3, 1, 2).float().div(255)  # [N, 3, H, W]
+    n = len(x)
+    with torch.no_grad():
+        st = model.init_state()
+        for i in range(min(8, n)):
+            _, st = model.step(x[i : i + 1], st)
+        st = model.init_state()
+        t = time.perf_counter()
+        for i in range(n):
+            _, st = model.step(x[i : i + 1], st)
+        torch_fps = n / (time.perf_counter() - t)
+        m = min(n, 2 * K)
+        t = time.perf_counter()
+        for i in range(m):
+            model.forward_sequence(x[max(0, i - K + 1) : i + 1][None])  # the whole window, every frame
+        nocache_fps = m / (time.perf_counter() - t)
+    return {"torch_fps": torch_fps, "nocache_fps": nocache_fps, "torch_frames": n, "nocache_frames": m}
+
+
+def run_bench(
+    model_dir,
+    frames: int = 300,
+    pose_only: bool = False,
+    provider: str = "cpu",
+    threads: int | None = None,
+    warmup: int = 64,
+    torch_frames: int = 100,
+    heap: bool = False,
+    checkpoints: int = 10,
+    with_torch: bool = True,
+) -> dict:
+    rec = StreamingReconstructor(model_dir, provider=provider, pose_only=pose_only, threads=threads)
+    pkg = rec.package
+    data = make_frames(frames + warmup, pkg.height, pkg.width)
+    for i in range(warmup):
+        rec.step(data[i])
+    rec.reset()
+    for b in (rec._enc, rec._dec, rec._dense, rec._ref):
+        if b is not None:
+            b.ms_total, b.calls = 0.0, 0
+    gc.collect()
+    if heap:
+        import tracemalloc
+
+        tracemalloc.start()
+    every = max(1, frames // checkpoints)
+    mem, heap_mb, at = [], [], []
+    base_rss = rss_mb()
+    t = time.perf_counter()
+    for i in range(frames):
+        rec.step(data[warmup + i])
+        if (i + 1) % every == 0 or i == frames - 1:
+            mem.append(round(rss_mb(), 2))
+            at.append(i + 1)
+            if heap:
+                heap_mb.append(round(tracemalloc.get_traced_memory()[0] / 2**20, 4))
+    elapsed = time.perf_counter() - t
+    if heap:
+        tracemalloc.stop()
+    fps = frames / elapsed
+    flops = pkg.manifest.get("flops_per_frame", {})
+    model_gflops = (flops.get("pose_only") if pose_only else flops.get("total")) or 0
+    gemm = gemm_gflops()
+    out = {
+        "model": str(model_dir),
+        "provider": provider,
+        "pose_only": pose_only,
+        "frames": frames,
+        "precision": pkg.precision,
+        "resolution": [pkg.height, pkg.width],
+        "fps": fps,
+        "ms_per_frame": {"total": 1e3 / fps, **rec.graph_latency_ms()},
+        "peak_memory_mb": max(mem),
+        "baseline_rss_mb": round(base_rss, 2),
+        "memory_mb_along_stream": mem,
+        "memory_checkpoints": at,
+        "gemm_gflops": gemm,
+        "model_gflops_per_frame": model_gflops / 1e9,
+        "achieved_gflops": model_gflops / 1e9 * fps,
+    }
+    out["fraction_of_gemm_rate"] = out["achieved_gflops"] / gemm if gemm else None
+    if heap:
+        out["python_heap_mb_along_stream"] = heap_mb
+    rec.close()
+    if with_torch:
+        tr = _torch_rates(model_dir, data[warmup : warmup + min(torch_frames, frames)], threads, pkg.window)
+        out.update(tr)
+        if tr.get("torch_fps"):
+            out["speedup_vs_torch"] = fps / tr["torch_fps"]
+            out["speedup_vs_nocache"] = fps / tr["nocache_fps"]
+    for k in ("torch_fps", "nocache_fps", "speedup_vs_torch", "speedup_vs_nocache"):
+        out.setdefault(k, None)
+    return out

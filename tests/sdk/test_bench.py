@@ -1,0 +1,37 @@
+import pytest
+from abot_edge.bench import run_bench
+
+FIELDS = (
+    "fps",
+    "ms_per_frame",
+    "peak_memory_mb",
+    "memory_mb_along_stream",
+    "torch_fps",
+    "nocache_fps",
+    "speedup_vs_torch",
+    "speedup_vs_nocache",
+    "gemm_gflops",
+    "model_gflops_per_frame",
+)
+
+
+def test_bench_small_has_every_field(tiny_package):
+    r = run_bench(tiny_package, frames=30, warmup=8, torch_frames=6, checkpoints=5)
+    for k in FIELDS:
+        assert r[k] is not None, k
+    assert set(r["ms_per_frame"]) >= {"total", "encoder", "decoder_step", "dense_head", "refiner"}
+    assert len(r["memory_mb_along_stream"]) == 5 == len(r["memory_checkpoints"])
+    assert r["speedup_vs_torch"] == pytest.approx(r["fps"] / r["torch_fps"])
+    assert r["speedup_vs_nocache"] == pytest.approx(r["fps"] / r["nocache_fps"])
+    assert r["model_gflops_per_frame"] > 0 and r["gemm_gflops"] > 0
+
+
+@pytest.mark.slow
+def test_memory_flat_over_5000_frames_pose_only(tiny_package):
+    """RSS and Python heap between frame 200 and frame 5,000 grow < 5 MB."""
+    r = run_bench(tiny_package, frames=5000, pose_only=True, heap=True, checkpoints=25, with_torch=False)
+    at = r["memory_checkpoints"]
+    i200 = at.index(200)
+    rss, heap = r["memory_mb_along_stream"], r["python_heap_mb_along_stream"]
+    assert max(rss[i200:]) - rss[i200] < 5.0, rss
+    assert max(heap[i200:]) - heap[i200] < 5.0, heap
