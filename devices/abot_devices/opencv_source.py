@@ -150,10 +150,9 @@ def open_source(spec: str) -> FrameSource:
 
         return parse_sim_spec(spec)
     if spec == "oak" or spec.startswith("oak:"):
-        raise SourceError(
-            f"source {spec!r}: the OAK/DepthAI adapter is not implemented yet; use a file, folder, "
-            "webcam:N (an OAK camera also enumerates as a UVC webcam) or sim"
-        )
+        from .oak import OakSource
+
+        return OakSource(device_id=spec.split(":", 1)[1] or None if ":" in spec else None)
     p = Path(spec)
     if p.is_dir():
         return FolderSource(p)

@@ -102,6 +102,11 @@ def run_stream(args) -> dict:
 
         port, baud = _port_baud(args.serial)
         sink = SerialOdometrySink(port, baud, fmt=args.serial_format)
+    rerun = None
+    if getattr(args, "rerun", None):
+        from .rerun_sink import RerunRecorder
+
+        rerun = RerunRecorder(args.rerun)
     status, error = "completed", None
     t0 = time.perf_counter()
     progress = _Progress(args.max_frames, "abot-edge run")
@@ -125,6 +130,8 @@ def run_stream(args) -> dict:
                     gt_writer.write(source.gt(frame.index)["T_world_cam"], res.timestamp)
                 if sink is not None:
                     sink.put(res, None if res.conf is None else float(res.conf.mean()))
+                if rerun is not None:
+                    rerun.log(res)
                 if vmap is not None and res.points_world is not None:
                     vmap.insert(res.points_world, res.conf, res.image)
                 if args.npz:
@@ -141,6 +148,8 @@ def run_stream(args) -> dict:
             gt_writer.close()
         if sink is not None:
             sink.close()
+        if rerun is not None:
+            rerun.close()
         elapsed = time.perf_counter() - t0
         if vmap is not None and len(vmap):
             pts, cols = vmap.points()
@@ -561,6 +570,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--npz", action="store_true", help="also write frames/NNNNNN.npz per frame")
     r.add_argument("--serial", default=None, help="stream poses out: PORT[:BAUD] (e.g. /dev/ttyUSB0:921600)")
     r.add_argument("--serial-format", default="abot", choices=["abot", "mavlink"])
+    r.add_argument("--rerun", default=None, help="record poses, images and points to FILE.rrd (viz extra)")
     r.set_defaults(fn=cmd_run)
 
     e = sub.add_parser("export", help="export a model package (needs the export extra)")

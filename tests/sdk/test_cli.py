@@ -98,3 +98,120 @@ def test_bad_source_and_missing_model_give_clear_errors(tiny_package, tmp_path, 
     assert "no such file or folder" in capsys.readouterr().err
     assert main(["run", "webcam:x", "--model", str(tmp_path), "--out", str(tmp_path / "o")]) == 2
     assert "manifest.json missing" in capsys.readouterr().err
+
+
+def test_run_on_sim_writes_ground_truth_and_eval(tiny_package, tmp_path):
+    out = tmp_path / "sim"
+    assert main(["run", "sim:street", "--model", str(tiny_package), "--out", str(out), "--max-frames", "15"]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    gt_t, _ = read_tum(out / "groundtruth_tum.txt")
+    est_t, _ = read_tum(out / "trajectory_tum.txt")
+    assert np.array_equal(gt_t, est_t) and len(gt_t) == 15
+    ev = s["eval"]
+    assert ev["model"]["n_poses"] == 15 and ev["constant_velocity"]["ate_rmse"] >= 0
+    assert (out / "trajectory.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_demo_with_a_package_prints_ate(tiny_package, tmp_path, capsys):
+    assert main(["demo", "--model", str(tiny_package), "--out", str(tmp_path / "demo"), "--max-frames", "12"]) == 0
+    err = capsys.readouterr().err
+    assert "ATE (Sim(3)-aligned)" in err and "constant-velocity baseline" in err
+
+
+def test_record_then_replay_keeps_timestamps(tmp_path):
+    rec = tmp_path / "rec"
+    assert main(["record", "sim:field", "--out", str(rec), "--max-frames", "6"]) == 0
+    from abot_devices import FolderSource
+
+    frames = list(FolderSource(rec))
+    assert len(frames) == 6
+    assert [f.t_ns for f in frames] == [int(round(i / 15 * 1e9)) for i in range(6)]
+
+
+def test_eval_cli_on_shared_trajectories(shared_dir, tmp_path, capsys):
+    root = shared_dir / "data" / "trajectories"
+    if not root.is_dir():
+        pytest.skip("shared trajectories not available")
+    png = tmp_path / "plot.png"
+    assert (
+        main(
+            [
+                "eval",
+                "--pred",
+                str(root / "fr2_desk_ORB.txt"),
+                "--gt",
+                str(root / "fr2_desk_groundtruth.txt"),
+                "--plot",
+                str(png),
+            ]
+        )
+        == 0
+    )
+    res = json.loads(capsys.readouterr().out)
+    for k in ("ate_rmse", "rpe_t", "rpe_r", "scale", "n_poses"):
+        assert k in res
+    assert res["n_poses"] > 2000 and 0 < res["ate_rmse"] < 0.05 and png.stat().st_size > 1000
+
+
+def test_run_streams_poses_to_a_serial_port(tiny_package, tmp_path):
+    pytest.importorskip("serial")
+    import os
+
+    from abot_devices.serial_link import Decoder
+
+    master, slave = os.openpty()
+    out = tmp_path / "ser"
+    assert (
+        main(
+            [
+                "run",
+                "sim:room",
+                "--model",
+                str(tiny_package),
+                "--out",
+                str(out),
+                "--max-frames",
+                "8",
+                "--pose-only",
+                "--serial",
+                f"{os.ttyname(slave)}:921600",
+            ]
+        )
+        == 0
+    )
+    os.set_blocking(master, False)
+    data = b""
+    try:
+        while True:
+            data += os.read(master, 65536)
+    except BlockingIOError:
+        pass
+    got = Decoder().feed(data)
+    s = json.loads((out / "summary.json").read_text())
+    assert len(got) == 8 == s["serial"]["sent"]
+    _, T = read_tum(out / "trajectory_tum.txt")
+    assert np.allclose([f.position for f in got], T[:, :3, 3], atol=1e-6)
+
+
+def test_rerun_recording(tiny_package, tmp_path):
+    pytest.importorskip("rerun")
+    rrd = tmp_path / "run.rrd"
+    assert (
+        main(
+            [
+                "run",
+                "sim:room",
+                "--model",
+                str(tiny_package),
+                "--out",
+                str(tmp_path / "r"),
+                "--max-frames",
+                "5",
+                "--rerun",
+                str(rrd),
+            ]
+        )
+        == 0
+    )
+    data = rrd.read_bytes()
+    assert data[:4] == b"RRF2" and len(data) > 10_000  # rerun's file magic; images and points inside
