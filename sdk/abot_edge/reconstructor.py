@@ -47,16 +47,44 @@ class FrameResult:
     latency_ms: dict = field(default_factory=dict)
 
 
+class DeviceBuffer:
+    """A fixed float32 tensor in ORT-managed device memory (an OrtValue), bound
+    by address. On CUDA this keeps the KV ring, the patch tokens and the dense
+    tokens on the GPU: nothing of them crosses the bus per frame, and the
+    addresses never change (what CUDA-graph capture needs)."""
+
+    def __init__(self, shape, device: str = "cuda", device_id: int = 0):
+        import onnxruntime as ort
+
+        self.shape, self.device, self.device_id = list(shape), device, device_id
+        self.value = ort.OrtValue.ortvalue_from_numpy(np.zeros(shape, np.float32), device, device_id)
+        self.ptr = self.value.data_ptr()
+        self.slot_bytes = int(np.prod(shape[1:])) * 4 if len(shape) > 1 else 4
+
+    def slot(self, i: int) -> tuple[int, list[int]]:
+        return self.ptr + i * self.slot_bytes, self.shape[1:]
+
+    def fill_zero(self) -> None:
+        self.value.update_inplace(np.zeros(self.shape, np.float32))
+
+    def numpy(self) -> np.ndarray:
+        return self.value.numpy()
+
+
 class KVRing:
     """K slots of one frame's KV each (``[K, Lg, 2, heads, T, dh]``), K-1 valid.
 
     Frame n goes to slot ``n % K``: that slot holds frame n-K, which has just
     left the window, so it is masked invalid for the step that overwrites it.
+    ``device`` other than None keeps the slots in device memory (DeviceBuffer).
     """
 
-    def __init__(self, shape: list[int], dtype=np.float32):
+    def __init__(self, shape: list[int], dtype=np.float32, device: str | None = None, device_id: int = 0):
         self.K = shape[0]
-        self.buf = np.zeros(shape, dtype)  # zero-filled: masked slots stay finite
+        if device is None:
+            self.buf = np.zeros(shape, dtype)  # zero-filled: masked slots stay finite
+        else:
+            self.buf = DeviceBuffer(shape, device, device_id)
         self.valid = np.zeros(self.K, np.float32)
         self.n = 0
 
@@ -73,7 +101,10 @@ class KVRing:
         self.n += 1
 
     def reset(self) -> None:
-        self.buf.fill(0)
+        if isinstance(self.buf, DeviceBuffer):
+            self.buf.fill_zero()
+        else:
+            self.buf.fill(0)
         self.valid.fill(0)
         self.n = 0
 
@@ -92,13 +123,22 @@ class _Bound:
         self.ms_total = 0.0
         self.calls = 0
 
-    def bind(self, inputs: dict[str, np.ndarray], outputs: dict[str, np.ndarray]) -> None:
+    def bind(self, inputs: dict, outputs: dict) -> None:
+        """Bind numpy arrays (host), DeviceBuffers, or (DeviceBuffer, slot) pairs by address."""
         for name, arr in inputs.items():
-            self._check(arr, name)
-            self.io.bind_input(name, "cpu", 0, np.float32, list(arr.shape), arr.ctypes.data)
+            self.io.bind_input(name, *self._where(arr, name))
         for name, arr in outputs.items():
-            self._check(arr, name)
-            self.io.bind_output(name, "cpu", 0, np.float32, list(arr.shape), arr.ctypes.data)
+            self.io.bind_output(name, *self._where(arr, name))
+
+    def _where(self, arr, name: str):
+        if isinstance(arr, tuple):  # (DeviceBuffer, slot index)
+            buf, i = arr
+            ptr, shape = buf.slot(i)
+            return buf.device, buf.device_id, np.float32, shape, ptr
+        if isinstance(arr, DeviceBuffer):
+            return arr.device, arr.device_id, np.float32, arr.shape, arr.ptr
+        self._check(arr, name)
+        return "cpu", 0, np.float32, list(arr.shape), arr.ctypes.data
 
     @staticmethod
     def _check(arr: np.ndarray, name: str) -> None:
@@ -136,16 +176,20 @@ class StreamingReconstructor:
         conf_threshold: float = 0.1,
         keep_image: bool = False,
         verify_checksums: bool = True,
+        device_buffers: str | None = "auto",
     ):
         if dense_every < 1:
             raise ValueError(f"{dense_every=} must be >= 1")
         self.package: ModelPackage = load_package(model_dir, verify_checksums=verify_checksums)
         self.rc = RuntimeConfig(provider=provider, threads=threads, fallback_to_cpu=fallback_to_cpu)
-        if provider != "cpu":
-            # Buffers below are host memory; on GPU ORT copies the cache per
-            # call unless device buffers are used (see DESIGN §4). Refuse to
-            # pretend: the device-resident ring is only implemented for CPU.
-            log.warning("provider %s: KV ring is host memory in this version (copied per step)", provider)
+        # Where the cache and the dense tokens live: "cuda" with the CUDA /
+        # TensorRT providers (nothing crosses the bus per frame), host numpy on
+        # CPU. "cpu" forces the DeviceBuffer code path on CPU (tests it there).
+        if device_buffers == "auto":
+            device_buffers = "cuda" if provider in ("cuda", "tensorrt") else None
+        self.device_buffers = device_buffers
+        if provider in ("migraphx", "rocm"):
+            log.info("provider %s: KV ring in host memory (ORT copies it per step on this EP)", provider)
         self.pose_only = pose_only
         self.dense_every = dense_every
         self.color = color
@@ -167,9 +211,10 @@ class StreamingReconstructor:
         # early-fusion packages also take the previous frame (the frame itself after a reset)
         self._stem_prev = "image_prev" in g["encoder"].inputs
         self._image_prev = z(g["encoder"].inputs["image"])
-        self._tokens = z(g["encoder"].outputs["patch_tokens"])
-        self.ring = KVRing(d_in["kv_cache"])
-        self._hidden = [z(d_out["hidden"]), z(d_out["hidden"])]  # ping-pong: this frame, previous frame
+        dev = (lambda shape: DeviceBuffer(shape, device_buffers)) if device_buffers else z  # noqa: E731
+        self._tokens = dev(g["encoder"].outputs["patch_tokens"])
+        self.ring = KVRing(d_in["kv_cache"], device=device_buffers)
+        self._hidden = [dev(d_out["hidden"]), dev(d_out["hidden"])]  # ping-pong: this frame, previous frame
         self._z = [z(d_out["z"]), z(d_out["z"])]
         self._q = z(d_out["q"])
         self._rot9 = z(d_out["rot9"])
@@ -199,7 +244,7 @@ class StreamingReconstructor:
         """Start a new stream: empty cache, identity pose, frame index 0."""
         self.ring.reset()
         for b in (*self._hidden, *self._z):
-            b.fill(0)
+            b.fill_zero() if isinstance(b, DeviceBuffer) else b.fill(0)
         if self._ref is not None:
             self._f_hist.fill(0)
             self._f_valid.fill(0)
@@ -272,7 +317,7 @@ class StreamingReconstructor:
         self._dec.bind(
             {"patch_tokens": self._tokens, "kv_cache": self.ring.buf, "kv_valid": self.ring.valid, "z_prev": z_prev},
             {
-                "kv_new": self.ring.buf[slot],
+                "kv_new": (self.ring.buf, slot) if isinstance(self.ring.buf, DeviceBuffer) else self.ring.buf[slot],
                 "hidden": cur,
                 "z": z_cur,
                 "q": self._q,

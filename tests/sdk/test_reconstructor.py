@@ -135,3 +135,21 @@ def test_kvring_slot_rotation():
     ring.begin()
     assert ring.n_valid() == 3
     assert seen == [0, 1, 2, 3, 0, 1, 2, 3, 0]
+
+
+def test_device_buffer_path_equals_host_path(tiny_package, frames):
+    """The OrtValue/address path the GPU uses (ring slots bound by pointer),
+    exercised on CPU: bit-identical to the numpy path over 2K frames."""
+    with (
+        StreamingReconstructor(tiny_package) as host,
+        StreamingReconstructor(tiny_package, device_buffers="cpu") as dev,
+    ):
+        ptr = dev.ring.buf.ptr
+        for i in range(2 * host.K):
+            a, b = host.step(frames[i % len(frames)]), dev.step(frames[i % len(frames)])
+            np.testing.assert_array_equal(a.T_world_cam, b.T_world_cam)
+            np.testing.assert_array_equal(a.points_cam, b.points_cam)
+        np.testing.assert_array_equal(host.ring.buf, dev.ring.buf.numpy())
+        assert dev.ring.buf.ptr == ptr
+        dev.reset()
+        assert not dev.ring.buf.numpy().any()
