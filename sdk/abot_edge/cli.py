@@ -490,6 +490,17 @@ def cmd_record(args) -> int:
     return 0
 
 
+def cmd_heldout(args) -> int:
+    from abot_devices.heldout import heldout_table
+
+    res = heldout_table(args.model, n_frames=args.frames, seeds=args.seeds, vo=not args.no_vo)
+    text = json.dumps(res, indent=2)
+    if args.out:
+        Path(args.out).write_text(text + "\n")
+    print(text)
+    return 0
+
+
 def cmd_bench(args) -> int:
     from .bench import run_bench
 
@@ -630,6 +641,14 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("--out", required=True)
     rc.add_argument("--max-frames", type=int, default=None)
     rc.set_defaults(fn=cmd_record)
+
+    ho = sub.add_parser("heldout", help="held-out simulated sequences: model vs constant velocity vs classical VO")
+    ho.add_argument("--model", required=True)
+    ho.add_argument("--frames", type=int, default=150)
+    ho.add_argument("--seeds", type=int, default=1)
+    ho.add_argument("--no-vo", action="store_true")
+    ho.add_argument("--out", default=None)
+    ho.set_defaults(fn=cmd_heldout)
 
     b = sub.add_parser("bench", help="FPS / latency / memory with the paper's protocol, vs torch and no-cache")
     b.add_argument("--model", required=True)

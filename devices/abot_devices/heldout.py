@@ -1,0 +1,94 @@
+"""Held-out evaluation on the simulated camera: a model package against
+(a) constant-velocity extrapolation of the first ground-truth step and
+(b) classical monocular VO (OpenCV: KLT tracks + essential matrix + pose
+recovery, with the true intrinsics). Seeds come from a range training never
+uses (training: ``SimClips(seed_base=0)`` counts up from 0), so scenes,
+textures and trajectories are unseen.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from abot_edge import StreamingReconstructor
+from abot_edge.metrics import evaluate
+from abot_edge.se3 import make_T
+
+from .sim import SimCamera
+
+HELDOUT_SEED_BASE = 1_000_000
+HELDOUT = (
+    ("street", "drive"),
+    ("room", "handheld"),
+    ("field", "quadruped"),
+    ("street", "quadruped"),
+    ("room", "real:fr2_desk"),
+)
+
+
+def constant_velocity(T_gt: np.ndarray) -> np.ndarray:
+    step = np.linalg.inv(T_gt[0]) @ T_gt[1]
+    out = [T_gt[0]]
+    for _ in range(len(T_gt) - 1):
+        out.append(out[-1] @ step)
+    return np.stack(out)
+
+
+def classical_vo(images: list[np.ndarray], K: np.ndarray) -> np.ndarray:
+    """Camera-to-world poses from KLT + 5-point RANSAC; unit-length steps
+    (monocular: no scale; the Sim(3) alignment fixes one global scale).
+    A failed step (too few tracks) repeats the previous motion."""
+    T = [np.eye(4)]
+    prev = cv2.cvtColor(images[0], cv2.COLOR_RGB2GRAY)
+    last = np.eye(4)
+    last[2, 3] = 1.0
+    for img in images[1:]:
+        cur = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+        p0 = cv2.goodFeaturesToTrack(prev, 800, 0.01, 7)
+        rel = last
+        if p0 is not None and len(p0) >= 8:
+            p1, st, _ = cv2.calcOpticalFlowPyrLK(prev, cur, p0, None, winSize=(21, 21), maxLevel=3)
+            ok = st.ravel() == 1
+            a, b = p0[ok].reshape(-1, 2), p1[ok].reshape(-1, 2)
+            if len(a) >= 8 and np.median(np.linalg.norm(a - b, axis=1)) > 0.3:
+                E, inl = cv2.findEssentialMat(b, a, K, cv2.RANSAC, 0.999, 1.0)
+                if E is not None and E.shape == (3, 3):
+                    n, R, t, _ = cv2.recoverPose(E, b, a, K, mask=inl)
+                    if n >= 8:
+                        # recoverPose maps points of frame a (prev) ... here b=cur, a=prev: X_prev = R X_cur + t
+                        rel = make_T(R, t.ravel() / (np.linalg.norm(t) + 1e-12))
+        T.append(T[-1] @ rel)
+        last = rel
+        prev = cur
+    return np.stack(T)
+
+
+def evaluate_sequence(
+    model_dir, scene: str, traj: str, n_frames: int, seed: int, width: int = 504, height: int = 280, vo: bool = True
+) -> dict:
+    cam = SimCamera(scene, traj, n_frames=n_frames, width=width, height=height, seed=seed)
+    images = [f.image for f in cam]
+    T_gt = cam.poses
+    t = cam.times
+    with StreamingReconstructor(model_dir, pose_only=True) as rec:
+        T_est = np.stack([rec.step(img, timestamp=float(ti)).T_world_cam for img, ti in zip(images, t, strict=True)])
+        fps_ms = rec.graph_latency_ms()
+    keep = ("ate_rmse", "rpe_t", "rpe_r", "scale")
+    row = {"scene": scene, "trajectory": traj, "seed": seed, "frames": n_frames, "latency_ms": fps_ms}
+    for name, T in (("model", T_est), ("constant_velocity", constant_velocity(T_gt))) + (
+        (("classical_vo", classical_vo(images, cam.K)),) if vo else ()
+    ):
+        r = evaluate(t, T_gt, t, T, "sim3", deltas=(1,), max_diff=1e-6)
+        row[name] = {k: r[k] for k in keep}
+    return row
+
+
+def heldout_table(model_dir, n_frames: int = 150, seeds: int = 1, vo: bool = True, sequences=HELDOUT) -> dict:
+    rows = []
+    for k, (scene, traj) in enumerate(sequences):
+        for s in range(seeds):
+            rows.append(evaluate_sequence(model_dir, scene, traj, n_frames, HELDOUT_SEED_BASE + 100 * k + s, vo=vo))
+    methods = [m for m in ("model", "constant_velocity", "classical_vo") if m in rows[0]]
+    mean = {m: {k: float(np.mean([r[m][k] for r in rows])) for k in ("ate_rmse", "rpe_t", "rpe_r")} for m in methods}
+    beats_cv = {k: mean["model"][k] < mean["constant_velocity"][k] for k in ("ate_rmse", "rpe_t", "rpe_r")}
+    return {"model_dir": str(model_dir), "rows": rows, "mean": mean, "model_beats_constant_velocity": beats_cv}

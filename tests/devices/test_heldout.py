@@ -1,0 +1,22 @@
+import numpy as np
+from abot_devices.heldout import HELDOUT_SEED_BASE, classical_vo, constant_velocity, heldout_table
+from abot_devices.sim import SimCamera
+from abot_edge.metrics import evaluate
+
+
+def test_heldout_table_structure(tiny_package):
+    res = heldout_table(tiny_package, n_frames=12, sequences=(("street", "drive"), ("room", "handheld")))
+    assert len(res["rows"]) == 2 and {r["seed"] for r in res["rows"]} >= {HELDOUT_SEED_BASE}
+    for m in ("model", "constant_velocity", "classical_vo"):
+        assert set(res["mean"][m]) == {"ate_rmse", "rpe_t", "rpe_r"}
+    assert set(res["model_beats_constant_velocity"]) == {"ate_rmse", "rpe_t", "rpe_r"}
+
+
+def test_classical_vo_tracks_a_turning_walk():
+    cam = SimCamera("field", "handheld", n_frames=40, seed=HELDOUT_SEED_BASE + 7)
+    imgs = [f.image for f in cam]
+    T = classical_vo(imgs, cam.K)
+    vo = evaluate(cam.times, cam.poses, cam.times, T, "sim3", deltas=(1,), max_diff=1e-6)
+    cv = evaluate(cam.times, cam.poses, cam.times, constant_velocity(cam.poses), "sim3", deltas=(1,), max_diff=1e-6)
+    assert vo["rpe_r"] < cv["rpe_r"]  # the classical baseline is a real one
+    assert np.isfinite(vo["ate_rmse"])
