@@ -29,9 +29,9 @@ def tiny_package(tmp_path_factory) -> Path:
 
 @pytest.fixture
 def frames():
-    from abot_export.verify import synthetic_frames
+    from abot_edge.bench import make_frames
 
-    return synthetic_frames(40, 150, 260, seed=3)
+    return make_frames(40, 150, 260, seed=3)
 
 
 def read_manifest(pkg: Path) -> dict:

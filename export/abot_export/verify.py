@@ -26,31 +26,16 @@ def reference_for(package, checkpoint: str | None = None):
     return build_model(cfg, seed=int(src["seed"]), init=src.get("init", "unit"))
 
 
-def synthetic_frames(n: int, H: int, W: int, seed: int = 0) -> np.ndarray:
-    """A smoothly moving random texture (uint8 ``[n, H, W, 3]``): frames that
-    look alike from one to the next, as video does."""
-    rng = np.random.default_rng(seed)
-    big = rng.random((H * 2, W * 2, 3)).astype(np.float32)
-    import cv2
-
-    big = cv2.GaussianBlur(big, (0, 0), 3)
-    big = (big - big.min()) / (big.max() - big.min())
-    out = np.empty((n, H, W, 3), np.uint8)
-    for i in range(n):
-        dy, dx = int(H / 2 + H / 3 * np.sin(i / 7)), int(W / 2 * (1 + np.sin(i / 11)) / 2)
-        out[i] = (big[dy : dy + H, dx : dx + W] * 255).astype(np.uint8)
-    return out
-
-
 def verify_package(
     model_dir, frames: int = 36, checkpoint: str | None = None, provider: str = "cpu", seed: int = 0
 ) -> dict:
     from abot_edge import StreamingReconstructor
+    from abot_edge.bench import make_frames
 
     rec = StreamingReconstructor(model_dir, provider=provider)
     pkg = rec.package
     model = reference_for(pkg, checkpoint)
-    imgs = synthetic_frames(frames, pkg.height, pkg.width, seed)
+    imgs = make_frames(frames, pkg.height, pkg.width, seed)
     state = model.init_state()
     err = {"points_abs": 0.0, "points_rel": 0.0, "conf": 0.0, "pose": 0.0, "rot": 0.0, "trans": 0.0, "dw": 0.0}
     T_ref, T_sdk = [], []
