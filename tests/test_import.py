@@ -21,8 +21,12 @@ def test_cli_help_lists_commands():
 def test_model_info_cli_runs():
     import json
 
-    out = subprocess.run([sys.executable, "-m", "abot_edge.cli", "model-info", "--config", "tiny"],
-                         capture_output=True, text=True, check=True)
+    out = subprocess.run(
+        [sys.executable, "-m", "abot_edge.cli", "model-info", "--config", "tiny"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     info = json.loads(out.stdout)
     assert info["params"]["total"] > 0 and info["flops"]["per_frame"] > 0
 
@@ -30,9 +34,29 @@ def test_model_info_cli_runs():
 def test_train_cli_bounded(tmp_path):
     import json
 
-    out = subprocess.run([sys.executable, "-m", "abot_edge.cli", "train", "--config", "tiny", "--steps", "2",
-                          "--clip-len", "4", "--warmup", "1", "--ckpt-every", "1", "--out", str(tmp_path / "t")],
-                         capture_output=True, text=True, check=True)
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "abot_edge.cli",
+            "train",
+            "--config",
+            "tiny",
+            "--steps",
+            "2",
+            "--clip-len",
+            "4",
+            "--warmup",
+            "1",
+            "--ckpt-every",
+            "1",
+            "--out",
+            str(tmp_path / "t"),
+        ],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     assert json.loads(out.stdout.strip().splitlines()[-1])["step"] == 2
     assert (tmp_path / "t" / "last" / "ema.safetensors").is_file()
     assert (tmp_path / "t" / "metrics.jsonl").read_text().strip()

@@ -63,15 +63,48 @@ def classical_vo(images: list[np.ndarray], K: np.ndarray) -> np.ndarray:
     return np.stack(T)
 
 
+def gt_world_points(cam: SimCamera, i: int) -> np.ndarray:
+    """Ground-truth world points of frame i's pixels ``[H, W, 3]`` (NaN where no surface)."""
+    f = cam.frame_with_gt(i)
+    H, W = f["depth"].shape
+    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    X = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(cam.K).T * f["depth"][..., None]
+    Xw = X @ f["T_world_cam"][:3, :3].T + f["T_world_cam"][:3, 3]
+    Xw[f["depth"] <= 0] = np.nan
+    return Xw
+
+
 def evaluate_sequence(
-    model_dir, scene: str, traj: str, n_frames: int, seed: int, width: int = 504, height: int = 280, vo: bool = True
+    model_dir,
+    scene: str,
+    traj: str,
+    n_frames: int,
+    seed: int,
+    width: int = 504,
+    height: int = 280,
+    vo: bool = True,
+    recon_every: int = 0,
 ) -> dict:
+    """One held-out sequence. ``recon_every=n`` also scores the dense points of
+    every n-th frame (rendered at the package resolution so pixels correspond)."""
+    if recon_every:
+        from abot_edge.package import load_package
+
+        pkg = load_package(model_dir)
+        width, height = pkg.width, pkg.height
     cam = SimCamera(scene, traj, n_frames=n_frames, width=width, height=height, seed=seed)
     images = [f.image for f in cam]
     T_gt = cam.poses
     t = cam.times
-    with StreamingReconstructor(model_dir, pose_only=True) as rec:
-        T_est = np.stack([rec.step(img, timestamp=float(ti)).T_world_cam for img, ti in zip(images, t, strict=True)])
+    pred_pts = []
+    with StreamingReconstructor(model_dir, pose_only=not recon_every, dense_every=max(1, recon_every)) as rec:
+        T_est = []
+        for i, (img, ti) in enumerate(zip(images, t, strict=True)):
+            r = rec.step(img, timestamp=float(ti))
+            T_est.append(r.T_world_cam)
+            if recon_every and r.points_cam is not None:
+                pred_pts.append((i, r.points_cam))
+        T_est = np.stack(T_est)
         fps_ms = rec.graph_latency_ms()
     keep = ("ate_rmse", "rpe_t", "rpe_r", "scale")
     row = {"scene": scene, "trajectory": traj, "seed": seed, "frames": n_frames, "latency_ms": fps_ms}
@@ -80,14 +113,33 @@ def evaluate_sequence(
     ):
         r = evaluate(t, T_gt, t, T, "sim3", deltas=(1,), max_diff=1e-6)
         row[name] = {k: r[k] for k in keep}
+    if pred_pts:
+        from abot_edge.recon_metrics import recon_metrics
+
+        # local point maps placed by the estimated trajectory, against the true surface
+        P = np.concatenate([(p @ T_est[i][:3, :3].T + T_est[i][:3, 3]).reshape(-1, 3) for i, p in pred_pts])
+        G = np.concatenate([gt_world_points(cam, i).reshape(-1, 3) for i, _ in pred_pts])
+        ok = np.isfinite(G).all(1)
+        m = recon_metrics(
+            P[ok], G[ok], threshold=0.05 * float(np.nanmedian(np.linalg.norm(G - T_gt[0][:3, 3], axis=1)))
+        )
+        row["recon"] = {
+            k: m[k] for k in ("chamfer", "accuracy", "completeness", "f1", "precision", "recall", "threshold", "scale")
+        }
     return row
 
 
-def heldout_table(model_dir, n_frames: int = 150, seeds: int = 1, vo: bool = True, sequences=HELDOUT) -> dict:
+def heldout_table(
+    model_dir, n_frames: int = 150, seeds: int = 1, vo: bool = True, sequences=HELDOUT, recon_every: int = 0
+) -> dict:
     rows = []
     for k, (scene, traj) in enumerate(sequences):
         for s in range(seeds):
-            rows.append(evaluate_sequence(model_dir, scene, traj, n_frames, HELDOUT_SEED_BASE + 100 * k + s, vo=vo))
+            rows.append(
+                evaluate_sequence(
+                    model_dir, scene, traj, n_frames, HELDOUT_SEED_BASE + 100 * k + s, vo=vo, recon_every=recon_every
+                )
+            )
     methods = [m for m in ("model", "constant_velocity", "classical_vo") if m in rows[0]]
     mean = {m: {k: float(np.mean([r[m][k] for r in rows])) for k in ("ate_rmse", "rpe_t", "rpe_r")} for m in methods}
     beats_cv = {k: mean["model"][k] < mean["constant_velocity"][k] for k in ("ate_rmse", "rpe_t", "rpe_r")}

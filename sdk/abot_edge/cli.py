@@ -493,7 +493,9 @@ def cmd_record(args) -> int:
 def cmd_heldout(args) -> int:
     from abot_devices.heldout import heldout_table
 
-    res = heldout_table(args.model, n_frames=args.frames, seeds=args.seeds, vo=not args.no_vo)
+    res = heldout_table(
+        args.model, n_frames=args.frames, seeds=args.seeds, vo=not args.no_vo, recon_every=args.recon_every
+    )
     text = json.dumps(res, indent=2)
     if args.out:
         Path(args.out).write_text(text + "\n")
@@ -647,6 +649,7 @@ def build_parser() -> argparse.ArgumentParser:
     ho.add_argument("--frames", type=int, default=150)
     ho.add_argument("--seeds", type=int, default=1)
     ho.add_argument("--no-vo", action="store_true")
+    ho.add_argument("--recon-every", type=int, default=0, help="also score dense points every N-th frame")
     ho.add_argument("--out", default=None)
     ho.set_defaults(fn=cmd_heldout)
 

@@ -5,11 +5,13 @@ from abot_edge.metrics import evaluate
 
 
 def test_heldout_table_structure(tiny_package):
-    res = heldout_table(tiny_package, n_frames=12, sequences=(("street", "drive"), ("room", "handheld")))
+    res = heldout_table(tiny_package, n_frames=12, sequences=(("street", "drive"), ("room", "handheld")), recon_every=6)
     assert len(res["rows"]) == 2 and {r["seed"] for r in res["rows"]} >= {HELDOUT_SEED_BASE}
     for m in ("model", "constant_velocity", "classical_vo"):
         assert set(res["mean"][m]) == {"ate_rmse", "rpe_t", "rpe_r"}
     assert set(res["model_beats_constant_velocity"]) == {"ate_rmse", "rpe_t", "rpe_r"}
+    rc = res["rows"][0]["recon"]
+    assert 0 <= rc["f1"] <= 1 and rc["chamfer"] > 0
 
 
 def test_classical_vo_tracks_a_turning_walk():
