@@ -354,13 +354,16 @@ class ABotRecon(nn.Module):
             mask = torch.where(valid, 0.0, MASK_NEG).to(x.dtype)  # [S, K]
             mask = mask[:, :, None].expand(S, K, T).reshape(1, S, 1, 1, K * T)  # [1, S, 1, 1, K*T]
             mask = mask.expand(B, S, 1, 1, K * T).reshape(B * S, 1, 1, K * T)
-            gather = src.clamp_min(0)
 
             def ctx(li, k, v):
                 h, dh = k.shape[1], k.shape[-1]
 
                 def window(t):
-                    t = t.view(B, S, h, T, dh)[:, gather]  # [B, S, K, h, T, dh]
+                    # shifted slices of a zero-padded copy, not an index gather: the
+                    # backward is then plain slice adds, deterministic on any thread count
+                    t = t.view(B, S, h, T, dh)
+                    t = torch.cat([t.new_zeros(B, K - 1, h, T, dh), t], dim=1)  # [B, K-1+S, h, T, dh]
+                    t = torch.stack([t[:, j : j + S] for j in range(K)], dim=2)  # [B, S, K, h, T, dh]
                     return t.permute(0, 1, 3, 2, 4, 5).reshape(B * S, h, K * T, dh)
 
                 return window(k), window(v), mask
@@ -459,7 +462,7 @@ class ABotRecon(nn.Module):
             K = cfg.window
             f_pad = torch.cat([f.new_zeros(B, K - 1, f.shape[-1]), f], dim=1)  # [B, K-1+S-1, Dr]
             idx = torch.arange(S - 1)[:, None] + torch.arange(K)[None, :]  # [S-1, K]
-            windows = f_pad[:, idx]  # [B, S-1, K, Dr]
+            windows = torch.stack([f_pad[:, j : j + S - 1] for j in range(K)], dim=2)  # [B, S-1, K, Dr]
             valid = (idx >= K - 1)[None].expand(B, -1, -1)  # [B, S-1, K]
             dw = self.refiner.temporal(windows.flatten(0, 1), valid.flatten(0, 1)).view(B, S - 1, 3)
         else:

@@ -182,14 +182,6 @@ class StreamingReconstructor:
             raise ValueError(f"{dense_every=} must be >= 1")
         self.package: ModelPackage = load_package(model_dir, verify_checksums=verify_checksums)
         self.rc = RuntimeConfig(provider=provider, threads=threads, fallback_to_cpu=fallback_to_cpu)
-        # Where the cache and the dense tokens live: "cuda" with the CUDA /
-        # TensorRT providers (nothing crosses the bus per frame), host numpy on
-        # CPU. "cpu" forces the DeviceBuffer code path on CPU (tests it there).
-        if device_buffers == "auto":
-            device_buffers = "cuda" if provider in ("cuda", "tensorrt") else None
-        self.device_buffers = device_buffers
-        if provider in ("migraphx", "rocm"):
-            log.info("provider %s: KV ring in host memory (ORT copies it per step on this EP)", provider)
         self.pose_only = pose_only
         self.dense_every = dense_every
         self.color = color
@@ -205,6 +197,18 @@ class StreamingReconstructor:
             self._ref = _Bound(g["refiner"].path, self.rc) if pkg.has_refiner else None
         except ProviderError:
             raise
+        # Where the cache and the dense tokens live: "cuda" when the CUDA or
+        # TensorRT provider is really active (nothing crosses the bus per
+        # frame), host numpy otherwise. "cpu" forces the DeviceBuffer code
+        # path on CPU (tests it there).
+        active = self._dec.sess.get_providers()[0]
+        if device_buffers == "auto":
+            gpu = active in ("CUDAExecutionProvider", "TensorrtExecutionProvider")
+            device_buffers = "cuda" if gpu else None
+        if active in ("MIGraphXExecutionProvider", "ROCMExecutionProvider"):
+            log.info("provider %s: KV ring in host memory (ORT copies it per step on this EP)", active)
+        self.device_buffers = device_buffers
+        self.provider_active = active
         d_in, d_out = g["decoder_step"].inputs, g["decoder_step"].outputs
         z = lambda shape: np.zeros(shape, np.float32)  # noqa: E731
         self._image = z(g["encoder"].inputs["image"])

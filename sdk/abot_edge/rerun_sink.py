@@ -37,7 +37,7 @@ class RerunRecorder:
         rec.log("world/trajectory", rr.LineStrips3D([np.asarray(self.track)]))
         if res.image is not None:
             H, W = res.image.shape[:2]
-            f = 0.5 * W / np.tan(self.fov / 2)
+            f = float(0.5 * W / np.tan(self.fov / 2))
             rec.log("world/camera/image", rr.Pinhole(focal_length=f, width=W, height=H))
             rec.log("world/camera/image", rr.Image((np.clip(res.image, 0, 1) * 255).astype(np.uint8)))
         if res.points_world is not None:
