@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 from abot_edge import StreamingReconstructor
 from abot_edge.metrics import evaluate
-from abot_edge.se3 import make_T
+from abot_edge.se3 import make_T, so3_log
 
 from .sim import SimCamera
 
@@ -51,12 +51,17 @@ def classical_vo(images: list[np.ndarray], K: np.ndarray) -> np.ndarray:
             ok = st.ravel() == 1
             a, b = p0[ok].reshape(-1, 2), p1[ok].reshape(-1, 2)
             if len(a) >= 8 and np.median(np.linalg.norm(a - b, axis=1)) > 0.3:
-                E, inl = cv2.findEssentialMat(b, a, K, cv2.RANSAC, 0.999, 1.0)
-                if E is not None and E.shape == (3, 3):
-                    n, R, t, _ = cv2.recoverPose(E, b, a, K, mask=inl)
-                    if n >= 8:
-                        # recoverPose maps points of frame a (prev) ... here b=cur, a=prev: X_prev = R X_cur + t
-                        rel = make_T(R, t.ravel() / (np.linalg.norm(t) + 1e-12))
+                try:
+                    E, inl = cv2.findEssentialMat(b, a, K, cv2.RANSAC, 0.999, 1.0)
+                    if E is not None and E.shape == (3, 3):
+                        # points1 = current, points2 = previous: X_prev = R X_cur + t
+                        n, R, t, _ = cv2.recoverPose(E, b, a, K, mask=inl)
+                        # a 5-point fit that turns > 20 deg in one frame (15 fps) is an
+                        # outlier: keep the last motion instead
+                        if n >= 8 and np.degrees(np.linalg.norm(so3_log(R))) < 20:
+                            rel = make_T(R, t.ravel() / (np.linalg.norm(t) + 1e-12))
+                except cv2.error:  # degenerate geometry (e.g. no parallax): keep the last motion
+                    pass
         T.append(T[-1] @ rel)
         last = rel
         prev = cur
