@@ -149,9 +149,9 @@ class ModelConfig:
 
 
 PRESETS: dict[str, ModelConfig] = {
-    # ~0.6M params; a streaming step takes a few ms on 2 CPU cores.
+    # 0.77M params (0.71M without the refiner); 112x196, 121 tokens/frame.
     "tiny": ModelConfig(),
-    # ~12M params; the laptop-CPU size class.
+    # 10.6M params (10.3M without the refiner); 126x224, 153 tokens/frame.
     "small": ModelConfig(
         name="small",
         img_h=126,
@@ -170,7 +170,7 @@ PRESETS: dict[str, ModelConfig] = {
         refiner_dim=64,
         refiner_heads=2,
     ),
-    # ~190M params; DINOv2 ViT-B/14-like.
+    # 338.5M params (335.5M without the refiner); DINOv2 ViT-B/14-like encoder, 504x280.
     "base": ModelConfig(
         name="base",
         img_h=280,
@@ -189,7 +189,7 @@ PRESETS: dict[str, ModelConfig] = {
         refiner_dim=192,
         refiner_heads=4,
     ),
-    # The bundled default model: ~3M params, 224x126, early fusion stem.
+    # The bundled default model's size: 3.16M params (2.93M without the refiner), 126x224, early fusion stem.
     "edge": ModelConfig(
         name="edge",
         img_h=126,
@@ -210,7 +210,7 @@ PRESETS: dict[str, ModelConfig] = {
         refiner_heads=2,
     ),
     # The paper: ViT-L/14 with 4 registers, 36-block 1024-d decoder, 16 heads,
-    # Pi3 heads. ~996M without the refiner, refiner ~4.75M.
+    # Pi3 heads: 1002.8M params, 998.0M without the refiner (paper: 996M), refiner 4.75M (paper: 4.75M).
     "large": ModelConfig(
         name="large",
         img_h=280,
@@ -232,6 +232,17 @@ PRESETS: dict[str, ModelConfig] = {
         refiner_dim=232,
         refiner_heads=4,
     ),
+}
+
+
+# Measured parameter counts (total, and without the refiner); tests rebuild each
+# preset on the meta device and assert these.
+PARAM_COUNTS: dict[str, tuple[int, int]] = {
+    "tiny": (767_135, 709_660),
+    "small": (10_576_415, 10_283_548),
+    "base": (338_516_511, 335_471_388),
+    "edge": (3_160_351, 2_934_812),
+    "large": (1_002_787_775, 998_033_180),
 }
 
 

@@ -234,6 +234,7 @@ def _eval_against_gt(out: Path) -> dict:
         series["aligned"][:, :3, 3],
         series["ate"],
         title=f"ATE {res['ate_rmse']:.3g} m (sim3)",
+        rpe_r=series.get("rpe_r"),
     )
     keep = ("n_poses", "ate_rmse", "rpe_t", "rpe_r", "scale")
     return {
@@ -525,6 +526,8 @@ def cmd_bench(args) -> int:
 
 
 def cmd_eval(args) -> int:
+    import numpy as np
+
     from .metrics import evaluate
     from .plot import plot_trajectories
     from .trajectory import read_trajectory
@@ -550,8 +553,11 @@ def cmd_eval(args) -> int:
             series["aligned"][:, :3, 3],
             series["ate"],
             title=f"ATE {res['ate_rmse']:.4g} ({args.align})",
+            rpe_r=series.get("rpe_r"),
         )
         res["plot"] = args.plot
+    if args.series:
+        res["series"] = {k: np.asarray(series[k]).round(6).tolist() for k in ("ate", "rpe_t", "rpe_r") if k in series}
     print(json.dumps(res, indent=2))
     return 0
 
@@ -675,6 +681,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--gt-format", default="auto", choices=["auto", "tum", "kitti", "euroc"])
     ev.add_argument("--max-diff", type=float, default=0.01, help="timestamp association tolerance (s)")
     ev.add_argument("--deltas", type=int, nargs="+", default=[1, 5, 10], help="RPE frame gaps")
+    ev.add_argument("--series", action="store_true", help="include per-frame ATE and running RPE (gap 1) lists")
     ev.set_defaults(fn=cmd_eval)
 
     d = sub.add_parser("demo", help="export -> verify -> stream, end to end on this machine")

@@ -126,5 +126,9 @@ def evaluate(
             rp[str(d)] = {"trans": r["trans"], "rot_deg": r["rot_deg"]}
     first = rp.get("1") or next(iter(rp.values()))
     out.update(rpe_t=first["trans"]["rmse"], rpe_r=first["rot_deg"]["rmse"], rpe=rp)
-    out["_series"] = {"ate": a["errors"], "aligned": P_al, "gt": G}
+    series = {"ate": a["errors"], "aligned": P_al, "gt": G}
+    if len(G) > 1:  # running RPE at gap 1, per frame pair
+        r1 = rpe(G, P_al, 1)
+        series.update(rpe_t=r1["trans_errors"], rpe_r=r1["rot_errors"])
+    out["_series"] = series
     return out

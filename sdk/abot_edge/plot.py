@@ -20,9 +20,11 @@ def plot_trajectories(
     errors: np.ndarray | None = None,
     title: str = "",
     size: tuple[int, int] = (900, 900),
+    rpe_r: np.ndarray | None = None,
 ) -> Path:
     """Top view (the two axes of largest extent) of the aligned estimate over
-    the ground truth, and the per-frame error curve beneath it."""
+    the ground truth, and the per-frame error curves beneath it (ATE and,
+    when given, the running RPE_r at gap 1)."""
     W, H = size
     img = np.full((H, W, 3), 255, np.uint8)
     both = np.concatenate([gt, est])
@@ -67,6 +69,21 @@ def plot_trajectories(
             1,
             cv2.LINE_AA,
         )
+        if rpe_r is not None and len(rpe_r) > 1:
+            r = np.asarray(rpe_r, float)
+            xs = np.linspace(40, W - 40, len(r))
+            ys = y0 + h - r / max(r.max(), 1e-12) * h
+            cv2.polylines(img, [np.stack([xs, ys], 1).round().astype(np.int32)], False, (0, 140, 200), 1, cv2.LINE_AA)
+            cv2.putText(
+                img,
+                f"running RPE_r, gap 1 (max {r.max():.3g} deg)",
+                (45, y0 + 32),
+                cv2.FONT_HERSHEY_SIMPLEX,
+                0.45,
+                (0, 140, 200),
+                1,
+                cv2.LINE_AA,
+            )
     path = Path(path)
     cv2.imwrite(str(path), img)
     return path

@@ -233,3 +233,14 @@ def test_early_fusion_stem_streaming_equals_sequence():
     with torch.no_grad():
         seq2 = model.forward_sequence(moved)
     assert (seq2["points"][:, 4] - seq["points"][:, 4]).abs().max() > 1e-3
+
+
+def test_preset_parameter_counts_are_what_the_presets_say():
+    from abot_export.config import PARAM_COUNTS
+
+    assert set(PARAM_COUNTS) == set(PRESETS)
+    for name, cfg in PRESETS.items():
+        with torch.device("meta"):
+            m = ABotRecon(cfg)
+        total = sum(p.numel() for p in m.parameters())
+        assert (total, total - sum(p.numel() for p in m.refiner.parameters())) == PARAM_COUNTS[name], name
