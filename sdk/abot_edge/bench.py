@@ -56,7 +56,7 @@ def make_frames(n: int, H: int, W: int, seed: int = 0) -> np.ndarray:
     return out
 
 
-def _torch_rates(model_dir, frames: np.ndarray, threads: int | None, K: int) -> dict:
+def _torch_rates(model_dir, frames: np.ndarray, threads: int | None, K: int, checkpoint: str | None = None) -> dict:
     try:
         import torch
         from abot_export.verify import reference_for
@@ -66,7 +66,10 @@ def _torch_rates(model_dir, frames: np.ndarray, threads: int | None, K: int) -> 
 
     if threads:
         torch.set_num_threads(threads)
-    model = reference_for(load_package(model_dir))
+    try:
+        model = reference_for(load_package(model_dir), checkpoint)
+    except ValueError as e:  # a checkpoint package without --checkpoint: no reference to time
+        return {"torch_fps": None, "nocache_fps": None, "torch_note": str(e)}
     x = torch.from_numpy(frames).permute(0, 3, 1, 2).float().div(255)  # [N, 3, H, W]
     n = len(x)
     with torch.no_grad():
@@ -97,6 +100,7 @@ def run_bench(
     heap: bool = False,
     checkpoints: int = 10,
     with_torch: bool = True,
+    checkpoint: str | None = None,
 ) -> dict:
     rec = StreamingReconstructor(model_dir, provider=provider, pose_only=pose_only, threads=threads)
     pkg = rec.package
@@ -152,7 +156,8 @@ def run_bench(
         out["python_heap_mb_along_stream"] = heap_mb
     rec.close()
     if with_torch:
-        tr = _torch_rates(model_dir, data[warmup : warmup + min(torch_frames, frames)], threads, pkg.window)
+        tr = _torch_rates(model_dir, data[warmup : warmup + min(torch_frames, frames)], threads, pkg.window,
+                          checkpoint)
         out.update(tr)
         if tr.get("torch_fps"):
             out["speedup_vs_torch"] = fps / tr["torch_fps"]

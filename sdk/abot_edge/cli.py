@@ -517,6 +517,7 @@ def cmd_bench(args) -> int:
         torch_frames=args.torch_frames,
         heap=args.heap,
         with_torch=not args.no_torch,
+        checkpoint=args.checkpoint,
     )
     text = json.dumps(res, indent=2)
     if args.out:
@@ -668,6 +669,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--threads", type=int, default=None)
     b.add_argument("--torch-frames", type=int, default=100, help="frames for the torch and no-cache baselines")
     b.add_argument("--no-torch", action="store_true", help="skip the torch baselines")
+    b.add_argument("--checkpoint", default=None, help="the package's source checkpoint (for the torch baselines)")
     b.add_argument("--heap", action="store_true", help="also track the Python heap (tracemalloc; slower)")
     b.add_argument("--out", default=None, help="also write the JSON here")
     b.set_defaults(fn=cmd_bench)

@@ -73,4 +73,7 @@ def make_session(path, rc: RuntimeConfig):
     so.inter_op_num_threads = 1
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     so.log_severity_level = 3
+    # Four sessions run one after another every frame: spinning worker threads
+    # of an idle session would steal the cores from the one that is running.
+    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     return ort.InferenceSession(str(path), so, providers=resolve_providers(rc))
