@@ -87,7 +87,11 @@ def export_package(
     tmp.mkdir(parents=True)
     model = model.eval().float()
     specs = graph_specs(cfg)
-    flops = graph_flops(model)
+    # counted on the meta device: there attention decomposes into matmuls the
+    # counter sees (CPU's fused SDPA kernel would be missed)
+    with torch.device("meta"):
+        meta_model = ABotRecon(cfg)
+    flops = graph_flops(meta_model)
     graphs, timings = {}, {}
     external = sum(p.numel() for p in model.parameters()) * 4 > SIZE_EXTERNAL
     for name, spec in specs.items():
