@@ -156,8 +156,7 @@ def run_bench(
         out["python_heap_mb_along_stream"] = heap_mb
     rec.close()
     if with_torch:
-        tr = _torch_rates(model_dir, data[warmup : warmup + min(torch_frames, frames)], threads, pkg.window,
-                          checkpoint)
+        tr = _torch_rates(model_dir, data[warmup : warmup + min(torch_frames, frames)], threads, pkg.window, checkpoint)
         out.update(tr)
         if tr.get("torch_fps"):
             out["speedup_vs_torch"] = fps / tr["torch_fps"]

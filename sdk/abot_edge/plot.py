@@ -55,34 +55,16 @@ def plot_trajectories(
     if errors is not None and len(errors) > 1:
         y0, h = int(H * 0.74), int(H * 0.22)
         cv2.rectangle(img, (40, y0), (W - 40, y0 + h), (200, 200, 200), 1)
-        e = np.asarray(errors, float)
-        xs = np.linspace(40, W - 40, len(e))
-        ys = y0 + h - e / max(e.max(), 1e-12) * h
-        cv2.polylines(img, [np.stack([xs, ys], 1).round().astype(np.int32)], False, (180, 60, 0), 1, cv2.LINE_AA)
-        cv2.putText(
-            img,
-            f"ATE per frame (max {e.max():.3g})",
-            (45, y0 + 15),
-            cv2.FONT_HERSHEY_SIMPLEX,
-            0.45,
-            (0, 0, 0),
-            1,
-            cv2.LINE_AA,
-        )
+        curves = [(errors, (180, 60, 0), "ATE per frame (max {:.3g})")]
         if rpe_r is not None and len(rpe_r) > 1:
-            r = np.asarray(rpe_r, float)
-            xs = np.linspace(40, W - 40, len(r))
-            ys = y0 + h - r / max(r.max(), 1e-12) * h
-            cv2.polylines(img, [np.stack([xs, ys], 1).round().astype(np.int32)], False, (0, 140, 200), 1, cv2.LINE_AA)
+            curves.append((rpe_r, (0, 140, 200), "running RPE_r, gap 1 (max {:.3g} deg)"))
+        for k, (values, col, label) in enumerate(curves):
+            v = np.asarray(values, float)
+            xs = np.linspace(40, W - 40, len(v))
+            ys = y0 + h - v / max(v.max(), 1e-12) * h
+            cv2.polylines(img, [np.stack([xs, ys], 1).round().astype(np.int32)], False, col, 1, cv2.LINE_AA)
             cv2.putText(
-                img,
-                f"running RPE_r, gap 1 (max {r.max():.3g} deg)",
-                (45, y0 + 32),
-                cv2.FONT_HERSHEY_SIMPLEX,
-                0.45,
-                (0, 140, 200),
-                1,
-                cv2.LINE_AA,
+                img, label.format(v.max()), (45, y0 + 15 + 17 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.45, col, 1, cv2.LINE_AA
             )
     path = Path(path)
     cv2.imwrite(str(path), img)
