@@ -124,3 +124,15 @@ def test_export_large_random_init(tmp_path):
     assert any(g["external_data"] for g in m["graphs"].values())
     pkg = load_package(tmp_path / "large")
     assert pkg.height == 280 and pkg.width == 504
+
+
+def test_shipped_default_model_verifies_against_its_checkpoint():
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    pkg, ckpt = root / "models" / "default", root / "runs" / "edge_stage1" / "last" / "ema.safetensors"
+    if not (pkg / "manifest.json").is_file():
+        pytest.skip("no default model shipped")
+    report = verify_package(pkg, frames=14, checkpoint=str(ckpt))
+    assert report["ok"], report
+    assert json.loads((pkg / "manifest.json").read_text())["config"]["name"] == "edge"
