@@ -11,7 +11,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 from abot_edge import StreamingReconstructor
-from abot_edge.metrics import evaluate
+from abot_edge.metrics import constant_velocity, evaluate
 from abot_edge.se3 import make_T, so3_log
 
 from .sim import SimCamera
@@ -24,14 +24,6 @@ HELDOUT = (
     ("street", "quadruped"),
     ("room", "real:fr2_desk"),
 )
-
-
-def constant_velocity(T_gt: np.ndarray) -> np.ndarray:
-    step = np.linalg.inv(T_gt[0]) @ T_gt[1]
-    out = [T_gt[0]]
-    for _ in range(len(T_gt) - 1):
-        out.append(out[-1] @ step)
-    return np.stack(out)
 
 
 def classical_vo(images: list[np.ndarray], K: np.ndarray) -> np.ndarray:

@@ -113,7 +113,7 @@ class Quad:
 LIGHT = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
 
 
-def _quad(P0, e1, e2, tex, inward=None) -> Quad:
+def _quad(P0, e1, e2, tex) -> Quad:
     q = Quad(np.asarray(P0, float), np.asarray(e1, float), np.asarray(e2, float), tex)
     q.shade = 0.55 + 0.45 * abs(float(q.normal @ LIGHT))
     return q
@@ -124,18 +124,17 @@ TILE_M = 8.0  # a multiple of the texture period (TEX / TEX_PX_PER_M = 4 m), so 
 
 def tile(q: Quad, size: float = TILE_M) -> list[Quad]:
     """Split a large quad into <= ``size`` tiles so each gets its own mip level."""
-    TILE_M = size  # noqa: N806
     l1, l2 = np.linalg.norm(q.e1), np.linalg.norm(q.e2)
-    n1, n2 = int(np.ceil(l1 / TILE_M)), int(np.ceil(l2 / TILE_M))
+    n1, n2 = int(np.ceil(l1 / size)), int(np.ceil(l2 / size))
     if n1 == n2 == 1:
         return [q]
     u1, u2 = q.e1 / l1, q.e2 / l2
     out = []
     for i in range(n1):
         for j in range(n2):
-            a1, a2 = i * TILE_M, j * TILE_M
+            a1, a2 = i * size, j * size
             P0 = q.P0 + a1 * u1 + a2 * u2
-            t = Quad(P0, u1 * min(TILE_M, l1 - a1), u2 * min(TILE_M, l2 - a2), q.tex, q.shade, q.one_sided)
+            t = Quad(P0, u1 * min(size, l1 - a1), u2 * min(size, l2 - a2), q.tex, q.shade, q.one_sided)
             out.append(t)
     return out
 

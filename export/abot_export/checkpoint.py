@@ -7,13 +7,13 @@ plus a human-readable ``<name>.json`` with the same config beside it.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
+from abot_edge.package import sha256_file as file_sha256
 
 from .config import ModelConfig
 from .model import ABotRecon, build_model
@@ -26,14 +26,6 @@ FORMAT_VERSION = "1"
 
 class CheckpointError(ValueError):
     pass
-
-
-def file_sha256(path: str | Path, chunk: int = 1 << 22) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
 
 
 def save_checkpoint(model: ABotRecon, path: str | Path, extra: dict | None = None) -> Path:

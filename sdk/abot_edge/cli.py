@@ -212,9 +212,8 @@ def cmd_serial_listen(args) -> int:
 def _eval_against_gt(out: Path) -> dict:
     """ATE/RPE of the run against the simulator's ground truth, plus the
     constant-velocity baseline (the first true step repeated) for scale."""
-    import numpy as np
 
-    from .metrics import evaluate
+    from .metrics import constant_velocity, evaluate
     from .plot import plot_trajectories
     from .trajectory import read_tum
 
@@ -222,11 +221,7 @@ def _eval_against_gt(out: Path) -> dict:
     t_est, T_est = read_tum(out / "trajectory_tum.txt")
     res = evaluate(t_gt, T_gt, t_est, T_est, "sim3", deltas=(1, 5), max_diff=1e-3)
     series = res.pop("_series")
-    step = np.linalg.inv(T_gt[0]) @ T_gt[1]
-    cv = [T_gt[0]]
-    for _ in range(len(T_gt) - 1):
-        cv.append(cv[-1] @ step)
-    base = evaluate(t_gt, T_gt, t_gt, np.stack(cv), "sim3", deltas=(1, 5), max_diff=1e-3)
+    base = evaluate(t_gt, T_gt, t_gt, constant_velocity(T_gt), "sim3", deltas=(1, 5), max_diff=1e-3)
     base.pop("_series")
     plot_trajectories(
         out / "trajectory.png",
@@ -491,17 +486,22 @@ def cmd_record(args) -> int:
     return 0
 
 
+def _emit(res: dict, out: str | None) -> int:
+    """Print a JSON report (and write it to ``out`` when given)."""
+    text = json.dumps(res, indent=2)
+    if out:
+        Path(out).write_text(text + "\n")
+    print(text)
+    return 0
+
+
 def cmd_heldout(args) -> int:
     from abot_devices.heldout import heldout_table
 
     res = heldout_table(
         args.model, n_frames=args.frames, seeds=args.seeds, vo=not args.no_vo, recon_every=args.recon_every
     )
-    text = json.dumps(res, indent=2)
-    if args.out:
-        Path(args.out).write_text(text + "\n")
-    print(text)
-    return 0
+    return _emit(res, args.out)
 
 
 def cmd_bench(args) -> int:
@@ -519,11 +519,7 @@ def cmd_bench(args) -> int:
         with_torch=not args.no_torch,
         checkpoint=args.checkpoint,
     )
-    text = json.dumps(res, indent=2)
-    if args.out:
-        Path(args.out).write_text(text + "\n")
-    print(text)
-    return 0
+    return _emit(res, args.out)
 
 
 def cmd_eval(args) -> int:

@@ -63,6 +63,15 @@ def align(T_gt: np.ndarray, T_est: np.ndarray, mode: str = "sim3") -> tuple[np.n
     return out, s
 
 
+def constant_velocity(T_gt: np.ndarray) -> np.ndarray:
+    """Baseline trajectory: the first ground-truth step ``T_0^-1 T_1`` repeated."""
+    step = inv_T(T_gt[0]) @ T_gt[1]
+    out = [np.asarray(T_gt[0], dtype=np.float64)]
+    for _ in range(len(T_gt) - 1):
+        out.append(out[-1] @ step)
+    return np.stack(out)
+
+
 def _stats(e: np.ndarray) -> dict:
     return {
         "rmse": float(np.sqrt((e**2).mean())),

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError, ProviderError
+from .errors import InputError
 from .package import ModelPackage, load_package
 from .preprocess import fit_to, to_rgb_float
 from .runtime import RuntimeConfig, make_session
@@ -190,13 +190,10 @@ class StreamingReconstructor:
         pkg = self.package
         self.H, self.W, self.K = pkg.height, pkg.width, pkg.window
         g = pkg.graphs
-        try:
-            self._enc = _Bound(g["encoder"].path, self.rc)
-            self._dec = _Bound(g["decoder_step"].path, self.rc)
-            self._dense = None if pose_only else _Bound(g["dense_head"].path, self.rc)
-            self._ref = _Bound(g["refiner"].path, self.rc) if pkg.has_refiner else None
-        except ProviderError:
-            raise
+        self._enc = _Bound(g["encoder"].path, self.rc)
+        self._dec = _Bound(g["decoder_step"].path, self.rc)
+        self._dense = None if pose_only else _Bound(g["dense_head"].path, self.rc)
+        self._ref = _Bound(g["refiner"].path, self.rc) if pkg.has_refiner else None
         # Where the cache and the dense tokens live: "cuda" when the CUDA or
         # TensorRT provider is really active (nothing crosses the bus per
         # frame), host numpy otherwise. "cpu" forces the DeviceBuffer code
