@@ -80,6 +80,7 @@ def run_stream(args) -> dict:
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    loop = getattr(args, "loop_closure", False)
     rec = StreamingReconstructor(
         args.model,
         provider=args.provider,
@@ -87,8 +88,20 @@ def run_stream(args) -> dict:
         dense_every=args.dense_every,
         fallback_to_cpu=args.fallback_cpu,
         threads=args.threads,
-        keep_image=not args.pose_only,
+        keep_image=loop or not args.pose_only,
+        descriptors=loop,
     )
+    lc = None
+    if loop:
+        from .loop import LoopClosure, LoopConfig
+
+        lc = LoopClosure(
+            args.model,
+            LoopConfig(model=args.lc_model, budget_mb=args.lc_budget_mb, kf_every=args.lc_keyframe_every),
+            provider=rec.provider_active.replace("ExecutionProvider", "").lower(),
+        )
+        # the corrected trajectory is rewritten (atomically) after every optimisation
+        lc.on_update = lambda lc_: lc_.write(out, with_map=False)
     vmap = None if args.pose_only else VoxelMap(voxel_size=args.voxel, conf_threshold=args.conf)
     traj = TrajectoryWriter(out / "trajectory_tum.txt", out / "trajectory_kitti.txt")
     source = open_source(args.source)
@@ -136,7 +149,11 @@ def run_stream(args) -> dict:
                     vmap.insert(res.points_world, res.conf, res.image)
                 if args.npz:
                     write_frame_npz(out / "frames", res)
-                progress.update()
+                if lc is not None:
+                    lc.push(res)
+                    progress.update(loops=lc.stats["accepted"])
+                else:
+                    progress.update()
     except KeyboardInterrupt as e:
         status = f"interrupted ({e or 'Ctrl-C'})"
     except AbotEdgeError as e:
@@ -151,6 +168,10 @@ def run_stream(args) -> dict:
         if rerun is not None:
             rerun.close()
         elapsed = time.perf_counter() - t0
+        if lc is not None:
+            # a finished stream waits for the last verifications; an interrupted one does not
+            lc.close(drain=status == "completed")
+            lc.write(out)
         if vmap is not None and len(vmap):
             pts, cols = vmap.points()
             write_ply(out / "map.ply", pts, cols)
@@ -171,6 +192,7 @@ def run_stream(args) -> dict:
             "serial": sink.stats if sink is not None else None,
             "outputs": sorted(p.name for p in out.iterdir()),
             "final_position": np.asarray(rec.chain.T_world_cur[:3, 3]).tolist(),
+            "loop_closure": lc.summary() if lc is not None else None,
         }
         if gt_writer is not None and gt_writer.n >= 3:
             summary["eval"] = _eval_against_gt(out)
@@ -232,11 +254,17 @@ def _eval_against_gt(out: Path) -> dict:
         rpe_r=series.get("rpe_r"),
     )
     keep = ("n_poses", "ate_rmse", "rpe_t", "rpe_r", "scale")
-    return {
+    report = {
         "model": {k: res[k] for k in keep},
         "constant_velocity": {k: base[k] for k in keep},
         "plot": str(out / "trajectory.png"),
     }
+    if (out / "trajectory_lc_tum.txt").is_file():
+        t_lc, T_lc = read_tum(out / "trajectory_lc_tum.txt")
+        lcr = evaluate(t_gt, T_gt, t_lc, T_lc, "sim3", deltas=(1, 5), max_diff=1e-3)
+        lcr.pop("_series")
+        report["model_loop_closed"] = {k: lcr[k] for k in keep}
+    return report
 
 
 def cmd_run(args) -> int:
@@ -587,6 +615,15 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--serial", default=None, help="stream poses out: PORT[:BAUD] (e.g. /dev/ttyUSB0:921600)")
     r.add_argument("--serial-format", default="abot", choices=["abot", "mavlink"])
     r.add_argument("--rerun", default=None, help="record poses, images and points to FILE.rrd (viz extra)")
+    r.add_argument(
+        "--loop-closure",
+        action="store_true",
+        help="retrieval + model-verified loops + GTSAM pose graph beside the stream (loop extra); "
+        "writes trajectory_lc_{tum,kitti}.txt, map_lc.ply, loops.json",
+    )
+    r.add_argument("--lc-model", default="se3", choices=["se3", "sim3"], help="pose graph: SE(3) or Sim(3)")
+    r.add_argument("--lc-budget-mb", type=float, default=256.0, help="memory for keyframe images and points")
+    r.add_argument("--lc-keyframe-every", type=int, default=3)
     r.set_defaults(fn=cmd_run)
 
     e = sub.add_parser("export", help="export a model package (needs the export extra)")

@@ -32,7 +32,9 @@ class FrameResult:
     (None on the first frame after a reset); ``dw`` ``[3]`` refiner residual
     (rad); ``points_cam`` ``[H, W, 3]`` float32 in the camera frame (OpenCV
     axes, model units); ``conf`` ``[H, W]`` sigmoid confidence;
-    ``points_world`` ``[H, W, 3]``; ``image`` ``[H, W, 3]`` the model input.
+    ``points_world`` ``[H, W, 3]``; ``image`` ``[H, W, 3]`` the model input;
+    ``descriptor`` ``[D]`` float32 mean of the encoder's patch tokens (place
+    recognition, when asked for).
     """
 
     index: int
@@ -44,6 +46,7 @@ class FrameResult:
     conf: np.ndarray | None = None
     points_world: np.ndarray | None = None
     image: np.ndarray | None = None
+    descriptor: np.ndarray | None = None
     latency_ms: dict = field(default_factory=dict)
 
 
@@ -177,6 +180,7 @@ class StreamingReconstructor:
         keep_image: bool = False,
         verify_checksums: bool = True,
         device_buffers: str | None = "auto",
+        descriptors: bool = False,
     ):
         if dense_every < 1:
             raise ValueError(f"{dense_every=} must be >= 1")
@@ -187,6 +191,7 @@ class StreamingReconstructor:
         self.color = color
         self.conf_threshold = conf_threshold
         self.keep_image = keep_image
+        self.descriptors = descriptors
         pkg = self.package
         self.H, self.W, self.K = pkg.height, pkg.width, pkg.window
         g = pkg.graphs
@@ -282,9 +287,10 @@ class StreamingReconstructor:
         rgb = to_rgb_float(image, self.color)
         return fit_to(rgb, self.H, self.W)
 
-    def step(self, image, timestamp: float | None = None) -> FrameResult:
+    def step(self, image, timestamp: float | None = None, dense: bool | None = None) -> FrameResult:
         """Process one frame. Bad input raises ``InputError`` and leaves the
-        stream exactly as it was (the caller counts the skip and goes on)."""
+        stream exactly as it was (the caller counts the skip and goes on).
+        ``dense`` overrides the ``dense_every`` schedule for this frame."""
         if self._enc is None:
             raise InputError("step() after close()")
         if timestamp is not None:
@@ -358,7 +364,10 @@ class StreamingReconstructor:
         res = FrameResult(
             index=n, timestamp=timestamp, T_world_cam=T_world_cam, T_prev_cur=T_prev_cur, dw=dw, latency_ms=lat
         )
-        if self._dense is not None and n % self.dense_every == 0:
+        if self.descriptors:
+            tok = self._tokens.numpy() if isinstance(self._tokens, DeviceBuffer) else self._tokens
+            res.descriptor = tok[0].mean(0)
+        if self._dense is not None and (n % self.dense_every == 0 if dense is None else dense):
             self._dense.bind({"hidden": cur}, self._dense_out)
             lat["dense_head"] = self._dense.run()
             res.points_cam = self._points[0].copy()

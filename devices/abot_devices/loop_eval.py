@@ -1,0 +1,166 @@
+"""Loop closure on the simulated camera: the stream with and without the
+loop-closure backend, against ground truth.
+
+``odometry="model"`` uses the model's own chain. ``odometry="noisy"`` keeps
+everything else of the model (descriptors, the verification windows, point
+maps) but replaces its relative poses by ground truth with injected drift
+(a yaw bias, a scale drift and white noise), brought into the model's units
+by the ratio of true to predicted depth on the first frame: the backend is
+then tested on a known, controllable drift.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from abot_edge import StreamingReconstructor
+from abot_edge.loop import LoopClosure, LoopConfig
+from abot_edge.metrics import evaluate
+from abot_edge.se3 import PoseChain, inv_T, make_T, so3_exp
+
+from .sim import SimCamera
+
+NOISE = {"yaw_deg": 0.25, "scale": 0.002, "rot_sigma_deg": 0.05, "trans_sigma": 0.02}
+
+
+def noisy_steps(T_gt: np.ndarray, unit: float, noise: dict, seed: int) -> list[np.ndarray]:
+    """Relative poses T_prev_cur of ``T_gt`` divided by ``unit`` (metres per
+    model unit) with drift: ``yaw_deg`` per frame about the camera's vertical
+    axis, translation scaled by (1 + ``scale``)^k, white rotation noise
+    (``rot_sigma_deg``) and translation noise (``trans_sigma`` of the step)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for k in range(1, len(T_gt)):
+        rel = inv_T(T_gt[k - 1]) @ T_gt[k]
+        w = np.radians(noise["rot_sigma_deg"]) * rng.standard_normal(3)
+        w[1] += np.radians(noise["yaw_deg"])
+        t = rel[:3, 3] / unit * (1 + noise["scale"]) ** k
+        t = t + noise["trans_sigma"] * np.linalg.norm(t) * rng.standard_normal(3)
+        out.append(make_T(rel[:3, :3] @ so3_exp(w), t))
+    return out
+
+
+def run_loop_sequence(
+    model_dir,
+    scene: str = "loop",
+    trajectory: str | None = None,
+    n_frames: int = 400,
+    seed: int = 1_000_123,
+    odometry: str = "model",
+    noise: dict | None = None,
+    cfg: LoopConfig | None = None,
+    loop: bool = True,
+    threads: int | None = None,
+    inject_wrong: bool = False,
+) -> dict:
+    """Stream one simulated sequence; -> metrics of the raw chain and (with
+    ``loop``) of the loop-closed trajectory, the backend's statistics, each
+    accepted loop's true distance, and per-frame latency of the stream side
+    (``rec.step`` + ``lc.push``)."""
+    if odometry not in ("model", "noisy"):
+        raise ValueError(f"{odometry=}: model or noisy")
+    rec = StreamingReconstructor(model_dir, threads=threads, descriptors=loop, keep_image=loop)
+    cam = SimCamera(scene, trajectory, n_frames=n_frames, width=rec.W, height=rec.H, seed=seed)
+    lc = LoopClosure(model_dir, cfg or LoopConfig()) if loop else None
+    T_gt = np.stack([cam.gt(i)["T_world_cam"] for i in range(n_frames)])
+    steps = chain = None
+    t, est, lat = [], [], []
+    try:
+        for i, fr in enumerate(cam):
+            t0 = time.perf_counter()
+            r = rec.step(fr.image, fr.t_ns * 1e-9, dense=True if (odometry == "noisy" and i == 0) else None)
+            if odometry == "noisy":
+                if i == 0:  # metres per model unit, from the first frame's depth
+                    depth = cam.frame_with_gt(0)["depth"]
+                    ok = (depth > 0) & (r.points_cam[..., 2] > 1e-6)
+                    unit = float(np.median(depth[ok] / r.points_cam[..., 2][ok]))
+                    steps, chain = noisy_steps(T_gt, unit, noise or NOISE, seed), PoseChain()
+                else:
+                    r.T_prev_cur = steps[i - 1]
+                    r.T_world_cam = chain.push(r.T_prev_cur)
+            if lc is not None:
+                lc.push(r)
+            lat.append(time.perf_counter() - t0)
+            t.append(r.timestamp)
+            est.append(r.T_world_cam)
+        wrong = None
+        if lc is not None:
+            lc.drain()
+            if inject_wrong:
+                wrong = inject_wrong_candidate(lc, T_gt)
+            lc.close()
+    finally:
+        if lc is not None:
+            lc.close(drain=False)
+        rec.close()
+    t, est = np.asarray(t), np.stack(est)
+    keep = ("ate_rmse", "rpe_t", "rpe_r", "scale")
+
+    def metrics(E):
+        m = evaluate(t, T_gt, t, E, "sim3", deltas=(1,), max_diff=1e-3)
+        return {k: m[k] for k in keep}
+
+    lat_ms = 1000 * np.asarray(lat[10:])
+    out = {
+        "scene": scene,
+        "trajectory": cam.trajectory,
+        "frames": n_frames,
+        "seed": seed,
+        "odometry": odometry,
+        "raw": metrics(est),
+        "latency_ms": {
+            "mean": float(lat_ms.mean()),
+            "median": float(np.median(lat_ms)),
+            "p95": float(np.percentile(lat_ms, 95)),
+        },
+        "revisits": revisit_frames(T_gt, (cfg or LoopConfig()).exclude_frames),
+    }
+    if lc is not None:
+        _, T_lc = lc.trajectory()
+        out["lc"] = metrics(T_lc)
+        out["backend"] = lc.summary()
+        out["loops"] = [
+            {
+                "frame_i": e.frame_i,
+                "frame_j": e.frame_j,
+                "true_distance_m": float(np.linalg.norm(T_gt[e.frame_i][:3, 3] - T_gt[e.frame_j][:3, 3])),
+                "ncc": e.checks["ncc"],
+                "inliers": min(e.checks["inliers_fwd"], e.checks["inliers_bwd"]),
+            }
+            for e in lc.loops
+        ]
+        out["wrong_candidate"] = wrong
+        out["_lc"] = lc
+    return out
+
+
+def revisit_frames(T_gt: np.ndarray, exclude: int, radius: float = 2.0) -> int:
+    """How many frames come within ``radius`` metres of a place passed more
+    than ``exclude`` frames earlier (0: the sequence never revisits)."""
+    p = T_gt[:, :3, 3]
+    n = 0
+    for i in range(exclude + 1, len(p)):
+        n += bool((np.linalg.norm(p[: i - exclude] - p[i], axis=1) < radius).any())
+    return n
+
+
+def inject_wrong_candidate(lc: LoopClosure, T_gt: np.ndarray, min_distance: float = 15.0) -> dict | None:
+    """Propose the keyframe pair (last keyframe, a keyframe far from it in
+    truth) to the verifier; -> what happened."""
+    frames = np.asarray(lc._kf_frames)
+    i = len(frames) - 1
+    d = np.linalg.norm(T_gt[frames, :3, 3] - T_gt[frames[i], :3, 3], axis=1)
+    far = np.flatnonzero((d > min_distance) & (np.arange(len(frames)) < i - lc.cfg.seq_len))
+    if not len(far):
+        return None
+    j = int(far[np.argmax(d[far])])
+    n_rej = len(lc.rejected)
+    edge = lc.try_loop(i, j)
+    return {
+        "frame_i": int(frames[i]),
+        "frame_j": int(frames[j]),
+        "true_distance_m": float(d[j]),
+        "accepted": edge is not None,
+        "checks": lc.rejected[-1]["checks"] if len(lc.rejected) > n_rej else (edge.checks if edge else None),
+    }

@@ -1,0 +1,267 @@
+"""Loop closure: retrieval, verification geometry, pose graph, the
+non-blocking frontend, and end-to-end on the simulated camera."""
+
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("gtsam")
+pytest.importorskip("faiss")
+
+from abot_edge.loop import (  # noqa: E402
+    LoopClosure,
+    LoopConfig,
+    LoopEdge,
+    PlaceIndex,
+    focal_from_points,
+    optimise_pose_graph,
+    pnp_on_points,
+    points_on_rays,
+)
+from abot_edge.reconstructor import FrameResult  # noqa: E402
+from abot_edge.se3 import inv_T, make_T, so3_exp, so3_log  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[2]
+DEFAULT = ROOT / "models" / "default"
+
+
+def rot_deg(R):
+    return float(np.degrees(np.linalg.norm(so3_log(R))))
+
+
+# ------------------------------------------------------------------ retrieval
+def test_place_index_exclusion_whitening_and_sequence_score():
+    rng = np.random.default_rng(0)
+    cfg = LoopConfig(whiten_after=20, seq_len=3, top_k=5)
+    idx = PlaceIndex(cfg)
+    common = 5.0 * rng.standard_normal(32)  # the shared direction raw pooled features have
+    places = rng.standard_normal((10, 32))
+    ids = [idx.add(common + places[k % 10] + 0.05 * rng.standard_normal(32)) for k in range(40)]
+    assert ids == list(range(40)) and idx.ready and idx.fits == 2  # fitted at 20, refitted at 40
+    # keyframe 35 shows place 5: the same place was seen at 5, 15, 25
+    for last in (30, 20, 12):
+        cands = idx.query(35, last)
+        assert cands and all(j <= last for j, _, _ in cands)  # the exclusion window is never searched
+        assert cands[0][0] % 10 == 5 and cands[0][1] > 0.8
+        assert idx.seq_score(35, cands[0][0] - 1) < 0.3  # one keyframe off: other places
+    # whitening removes the common direction: raw cosines are all ~1, whitened ones are not
+    assert np.abs(idx.white[0] @ idx.white[1]) < 0.5
+    assert idx.query(35, -1) == []
+
+
+# ---------------------------------------------------------------- geometry
+def _pinhole_points(H=60, W=100, f=80.0, seed=0):
+    rng = np.random.default_rng(seed)
+    z = rng.uniform(2, 6, (H, W))
+    return points_on_rays(z, f), z
+
+
+def test_focal_from_points_recovers_the_pinhole():
+    pts, _ = _pinhole_points(f=83.5)
+    assert focal_from_points(pts, np.ones(pts.shape[:2], bool)) == pytest.approx(83.5, rel=1e-5)
+    assert np.isnan(focal_from_points(pts, np.zeros(pts.shape[:2], bool)))
+
+
+def test_pnp_on_true_depth_recovers_the_relative_pose():
+    from abot_devices.sim import SimCamera
+
+    cam = SimCamera("street", "drive", n_frames=10, width=224, height=126, seed=5)
+    a, b = cam.frame_with_gt(0), cam.frame_with_gt(2)
+    f = cam.K[0, 0]
+    pts = points_on_rays(a["depth"], f)
+    T_b_a, info = pnp_on_points(a["image"], b["image"], pts, a["depth"] > 0, f)
+    true = inv_T(b["T_world_cam"]) @ a["T_world_cam"]
+    assert T_b_a is not None and info["inliers"] >= LoopConfig().min_inliers
+    assert rot_deg(T_b_a[:3, :3].T @ true[:3, :3]) < 0.5
+    assert np.linalg.norm(T_b_a[:3, 3] - true[:3, 3]) < 0.1 * max(np.linalg.norm(true[:3, 3]), 0.1)
+    # another place entirely: no geometric agreement
+    c = SimCamera("street", "drive", n_frames=10, width=224, height=126, seed=99).frame_with_gt(0)
+    T_bad, info_bad = pnp_on_points(a["image"], c["image"], pts, a["depth"] > 0, f)
+    assert T_bad is None or info_bad["inliers"] < LoopConfig().min_inliers
+
+
+# --------------------------------------------------------------- pose graph
+def _square(n=120, side=10.0):
+    """Camera-to-world poses around a square (x forward along the path)."""
+    per = np.linspace(0, 4, n, endpoint=False)
+    seg, f = per.astype(int), per % 1
+    c = np.array([[0, 0], [side, 0], [side, side], [0, side], [0, 0]], float)
+    xy = c[seg] * (1 - f[:, None]) + c[seg + 1] * f[:, None]
+    T = []
+    for k in range(n):
+        d = xy[(k + 1) % n] - xy[k]
+        yaw = np.arctan2(d[1], d[0])
+        R = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
+        T.append(make_T(R, np.r_[xy[k], 0.0]))
+    return np.stack(T)
+
+
+def _drifted(T, yaw_per_step=0.01, scale_per_step=0.0):
+    out = [T[0]]
+    for k in range(1, len(T)):
+        rel = inv_T(T[k - 1]) @ T[k]
+        rel = make_T(rel[:3, :3] @ so3_exp(np.r_[0, 0, yaw_per_step]), rel[:3, 3] * (1 + scale_per_step) ** k)
+        out.append(out[-1] @ rel)
+    return np.stack(out)
+
+
+def _ate(A, B):
+    return float(np.sqrt(np.mean(np.sum((A[:, :3, 3] - B[:, :3, 3]) ** 2, 1))))
+
+
+def _closing_loop(gt, k=0, scale_drift=0.0):
+    """The true edge (n-1-k) -> k of a closed square, as the verifier reports
+    it: translation in k's stream units, scale s_i / s_j of the drifted stream."""
+    n = len(gt)
+    i = n - 1 - k
+    T = inv_T(gt[k]) @ gt[i]
+    T[:3, 3] *= (1 + scale_drift) ** k
+    return LoopEdge(i, k, i, k, T, 1.0, scale=(1 + scale_drift) ** (k - i))
+
+
+def _unscaled(T):
+    T = T.copy()
+    T[:, :3, :3] /= np.cbrt(np.linalg.det(T[:, :3, :3]))[:, None, None]
+    return T
+
+
+def test_pose_graph_closes_a_drifted_square():
+    gt = _square()
+    raw = _drifted(gt, 0.004)
+    step = float(np.median(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1)))
+    for model in ("se3", "sim3"):
+        corr, rep = optimise_pose_graph(raw, np.arange(len(gt)), [_closing_loop(gt)], LoopConfig(model=model), step)
+        assert rep["error_after"] < rep["error_before"]
+        assert _ate(_unscaled(corr), gt) < 0.35 * _ate(raw, gt), model
+        assert np.allclose(corr[0], raw[0], atol=1e-6)  # the first keyframe is fixed
+
+
+def test_sim3_graph_undoes_scale_drift_that_se3_cannot():
+    gt = _square()
+    raw = _drifted(gt, 0.004, scale_per_step=0.003)  # the stream's units grow 43% around the square
+    step = float(np.median(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1)))
+    loops = [_closing_loop(gt, k, 0.003) for k in (0, 1, 2)]
+    ate = {}
+    for model in ("se3", "sim3"):
+        corr, _ = optimise_pose_graph(raw, np.arange(len(gt)), loops, LoopConfig(model=model), step)
+        ate[model] = _ate(_unscaled(corr), gt)
+    assert ate["sim3"] < 0.2 * _ate(raw, gt) and ate["sim3"] < 0.3 * ate["se3"], ate
+
+
+def test_pose_graph_drops_a_loop_that_disagrees():
+    gt = _square()
+    raw = _drifted(gt, 0.004)
+    n = len(gt)
+    good = [LoopEdge(n - 1 - k, k, n - 1 - k, k, inv_T(gt[k]) @ gt[n - 1 - k], 1.0) for k in (0, 1, 2)]
+    wrong = LoopEdge(60, 5, 60, 5, np.eye(4), 1.0)  # opposite corners claimed to coincide
+    step = float(np.median(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1)))
+    corr, rep = optimise_pose_graph(raw, np.arange(n), [*good, wrong], LoopConfig(), step)
+    assert rep["loops_dropped"] == [3]
+    assert _ate(corr, gt) < 0.35 * _ate(raw, gt)
+
+
+# ----------------------------------------------------------------- frontend
+def _result(n, T, rng, H=126, W=224):
+    return FrameResult(
+        index=n,
+        timestamp=0.1 * n,
+        T_world_cam=T,
+        T_prev_cur=np.eye(4) if n else None,
+        image=rng.random((H, W, 3), dtype=np.float32),
+        descriptor=rng.standard_normal(16).astype(np.float32),
+    )
+
+
+def test_push_never_waits_for_the_worker_and_trajectory_follows_corrections(monkeypatch):
+    if not (DEFAULT / "manifest.json").is_file():
+        pytest.skip("no default model package")
+    gate = threading.Event()
+    lc = LoopClosure(DEFAULT, LoopConfig(kf_every=2, whiten_after=4, exclude_frames=4, seq_len=1, min_score=-1.0))
+    monkeypatch.setattr(lc, "try_loop", lambda *a, **k: gate.wait())  # a verification that hangs
+    rng = np.random.default_rng(0)
+    T = np.eye(4)
+    try:
+        for n in range(200):
+            T = T @ make_T(np.eye(3), np.r_[0, 0, 0.1])
+            lc.push(_result(n, T.copy(), rng))
+        assert lc.n_frames == 200  # every frame taken while the worker is stuck
+        assert lc.stats["jobs_dropped"] > 0 and lc.stats["keyframes"] == 99
+        t, traj = lc.trajectory()
+        assert len(t) == 200 and np.allclose(traj[-1], T)  # no correction yet: the raw chain
+        # a correction of the keyframes moves every frame, those after the last keyframe too
+        shift = make_T(so3_exp(np.r_[0, 0.1, 0]), np.r_[1.0, 0, 0])
+        with lc._lock:
+            frames = np.asarray(lc._kf_frames)
+        lc._corr = (np.einsum("ij,njk->nik", shift, lc._raw(frames[:50])), 50)
+        _, traj2 = lc.trajectory()
+        assert np.allclose(traj2[frames[10]], shift @ traj[frames[10]])
+        assert np.allclose(traj2[-1], shift @ traj[-1])  # frames past keyframe 49 follow the newest correction
+        assert np.allclose(traj2[:2], traj[:2])  # before the first keyframe: raw
+    finally:
+        gate.set()
+        lc.close(drain=False)
+
+
+def test_keyframe_memory_stays_under_budget():
+    if not (DEFAULT / "manifest.json").is_file():
+        pytest.skip("no default model package")
+    per_kf = 3 * 126 * 224 * 3  # context 2 + keyframe, uint8
+    lc = LoopClosure(DEFAULT, LoopConfig(kf_every=1, budget_mb=40 * per_kf / 1e6, whiten_after=10**6))
+    rng = np.random.default_rng(1)
+    try:
+        for n in range(300):
+            lc.push(_result(n, np.eye(4), rng))
+        s = lc.summary()
+        assert s["keyframes"] == 298 and s["images_dropped"] > 200
+        kept = sum(k.nbytes() for k in lc._kf.values())
+        assert kept <= 40 * per_kf and kept == lc._kf_bytes
+        assert lc._kf[297].images is not None  # the newest keyframes keep their images
+    finally:
+        lc.close(drain=False)
+
+
+def test_push_needs_descriptor_and_image():
+    if not (DEFAULT / "manifest.json").is_file():
+        pytest.skip("no default model package")
+    from abot_edge.errors import AbotEdgeError
+
+    lc = LoopClosure(DEFAULT)
+    try:
+        with pytest.raises(AbotEdgeError, match="descriptors=True"):
+            lc.push(FrameResult(index=0, timestamp=0.0, T_world_cam=np.eye(4)))
+    finally:
+        lc.close()
+
+
+# --------------------------------------------------------------- end to end
+@pytest.fixture(scope="module")
+def noisy_loop_run():
+    if not (DEFAULT / "manifest.json").is_file():
+        pytest.skip("no default model package")
+    from abot_devices.loop_eval import run_loop_sequence
+
+    return run_loop_sequence(DEFAULT, "loop", None, 400, odometry="noisy", inject_wrong=True)
+
+
+def test_loop_closure_cuts_drift_on_a_revisiting_sequence(noisy_loop_run):
+    r = noisy_loop_run
+    assert r["revisits"] > 50 and r["backend"]["accepted"] >= 1
+    assert r["lc"]["ate_rmse"] <= 0.7 * r["raw"]["ate_rmse"], (r["raw"], r["lc"])
+    assert all(e["true_distance_m"] < 2.0 for e in r["loops"])  # every accepted loop is a true revisit
+
+
+def test_an_injected_wrong_candidate_is_rejected(noisy_loop_run):
+    w = noisy_loop_run["wrong_candidate"]
+    assert w is not None and w["true_distance_m"] > 15 and not w["accepted"] and w["checks"]["reasons"]
+
+
+def test_no_loop_on_a_sequence_that_never_revisits():
+    if not (DEFAULT / "manifest.json").is_file():
+        pytest.skip("no default model package")
+    from abot_devices.loop_eval import run_loop_sequence
+
+    r = run_loop_sequence(DEFAULT, "street", "drive", 300, seed=1_000_007, odometry="noisy")
+    assert r["revisits"] == 0
+    assert r["backend"]["accepted"] == 0 and r["lc"]["ate_rmse"] == pytest.approx(r["raw"]["ate_rmse"])
