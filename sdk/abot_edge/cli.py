@@ -550,6 +550,40 @@ def cmd_bench(args) -> int:
     return _emit(res, args.out)
 
 
+def cmd_loop_bench(args) -> int:
+    """Loop closure on the simulated camera: per-frame stream latency with the
+    backend off and on (same sequence, same process), ATE without and with it
+    (the model's odometry and ground truth with injected drift), and a
+    sequence that never revisits."""
+    from abot_devices.loop_eval import run_loop_sequence
+
+    def clean(r):
+        r.pop("_lc", None)
+        return r
+
+    kw = {"n_frames": args.frames, "threads": args.threads}
+    off = clean(run_loop_sequence(args.model, "loop", odometry="model", loop=False, **kw))
+    on = clean(run_loop_sequence(args.model, "loop", odometry="model", loop=True, **kw))
+    noisy = clean(run_loop_sequence(args.model, "loop", odometry="noisy", inject_wrong=True, **kw))
+    street = clean(run_loop_sequence(args.model, "street", "drive", seed=1_000_007, odometry="noisy", **kw))
+    lat = {k: on["latency_ms"][k] / off["latency_ms"][k] for k in ("mean", "median", "p95")}
+    res = {
+        "model": str(args.model),
+        "frames": args.frames,
+        "latency_ms_off": off["latency_ms"],
+        "latency_ms_on": on["latency_ms"],
+        "latency_ratio_on_off": lat,
+        "model_odometry": on,
+        "noisy_odometry": noisy,
+        "never_revisits": street,
+        "ate_drop": {
+            "model_odometry": 1 - on["lc"]["ate_rmse"] / on["raw"]["ate_rmse"],
+            "noisy_odometry": 1 - noisy["lc"]["ate_rmse"] / noisy["raw"]["ate_rmse"],
+        },
+    }
+    return _emit(res, args.out)
+
+
 def cmd_eval(args) -> int:
     import numpy as np
 
@@ -706,6 +740,13 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--heap", action="store_true", help="also track the Python heap (tracemalloc; slower)")
     b.add_argument("--out", default=None, help="also write the JSON here")
     b.set_defaults(fn=cmd_bench)
+
+    lb = sub.add_parser("loop-bench", help="loop closure on the simulated camera: latency off/on, ATE without/with")
+    lb.add_argument("--model", required=True)
+    lb.add_argument("--frames", type=int, default=400)
+    lb.add_argument("--threads", type=int, default=None)
+    lb.add_argument("--out", default=None, help="also write the JSON here")
+    lb.set_defaults(fn=cmd_loop_bench)
 
     ev = sub.add_parser("eval", help="ATE / RPE of a trajectory against ground truth")
     ev.add_argument("--pred", required=True)

@@ -15,16 +15,24 @@ loop constraints and a keyframe pose graph, all in a background worker so
   the last ``seq_len`` keyframes against the keyframes before the candidate,
   SeqSLAM-style: one street corner looks like the next, a run of them does not);
   score threshold; non-maximum suppression after an accepted loop.
-- Verification: the model itself runs on a joint window (context frames before
-  j, then frame i) -> T_j<-i, and the other way (before i, then j) -> T_i<-j.
-  Accepted only when the two agree (rotation and translation of
-  T_j<-i T_i<-j) and frame i's point map, moved by T_j<-i and projected into
-  frame j, lands on the same image content (NCC over enough overlap).
+- Verification: the model runs on a joint window (context frames before j,
+  then frame i): its T_j<-i and frame i's depth in j's context. The shipped
+  model's own T_j<-i between two views of one place sits at its motion prior
+  (forward and backward estimates disagree by two typical steps), so the
+  measurement is PnP-RANSAC of frame i's model depth (placed on the rays of
+  the focal fitted to its point map) against ORB matches in frame j; the same
+  the other way round (context before i, then j). Accepted only when both
+  have enough inliers, agree (T_j<-i T_i<-j near identity) and frame i's
+  points, moved by the result into j, land on the same image content (NCC
+  over enough overlap). Depth ratios between the windows and the stream give
+  the edge in j's stream units and the relative scale (Sim(3) edges).
 - Pose graph (GTSAM): keyframe nodes, odometry edges from the stream's chain,
-  loop edges; Pose3 or Similarity3 (monocular scale drift);
-  Levenberg-Marquardt after each accepted loop, loops that disagree with the
-  rest dropped by their residual. Frames between
-  keyframes follow their keyframe rigidly.
+  loop edges; Pose3 or Similarity3 (monocular scale drift); Levenberg-
+  Marquardt after each accepted loop, in a child process (GTSAM keeps the GIL
+  while it solves: in-process it stalled the stream thread 0.28 s at 3000
+  keyframes); loops whose residual is far above the others' are dropped.
+  Frames between keyframes follow their keyframe rigidly; frames after the
+  last optimised keyframe follow the newest correction.
 
 Memory: per keyframe a descriptor (<= 128 floats) and a pose; images for
 re-inference (context + 1 frames, uint8 model input) and a small point sample
@@ -89,6 +97,7 @@ class LoopConfig:
     loop_scale_sigma: float = 0.05  # log-scale, Sim(3) loop edges
     loop_outlier_ratio: float = 10.0  # a loop whose residual exceeds this many times the median is dropped
     queue_size: int = 8  # pending verification jobs; more are dropped (counted)
+    graph_process: bool = True  # optimise in a child process (GTSAM holds the GIL while it solves)
     worker_nice: int = 10  # the worker thread runs at a lower priority than the stream
 
     def __post_init__(self):
@@ -542,6 +551,70 @@ def optimise_pose_graph(
     return out, report
 
 
+class _GraphProcess:
+    """``optimise_pose_graph`` in a child interpreter (``python -m
+    abot_edge.loop --graph-worker``), length-prefixed pickles over its
+    stdin/stdout. A plain subprocess, not multiprocessing: spawn would
+    re-import the user's main script."""
+
+    def __init__(self):
+        import subprocess
+        import sys
+
+        self.p = subprocess.Popen(
+            [sys.executable, "-m", "abot_edge.loop", "--graph-worker"], stdin=subprocess.PIPE, stdout=subprocess.PIPE
+        )
+
+    def call(self, *args):
+        import pickle
+        import struct
+
+        data = pickle.dumps(args, protocol=pickle.HIGHEST_PROTOCOL)
+        self.p.stdin.write(struct.pack("<Q", len(data)) + data)
+        self.p.stdin.flush()
+        res = pickle.loads(_read_exact(self.p.stdout, struct.unpack("<Q", _read_exact(self.p.stdout, 8))[0]))
+        if isinstance(res, BaseException):
+            raise res
+        return res
+
+    def close(self) -> None:
+        try:
+            self.p.stdin.close()
+            self.p.wait(timeout=10)
+        except Exception:  # noqa: BLE001 - a stuck child is killed, whatever went wrong
+            self.p.kill()
+
+
+def _read_exact(f, n: int) -> bytes:
+    buf = b""
+    while len(buf) < n:
+        chunk = f.read(n - len(buf))
+        if not chunk:
+            raise EOFError("pose-graph process closed its pipe")
+        buf += chunk
+    return buf
+
+
+def _graph_worker_main() -> None:
+    import pickle
+    import struct
+    import sys
+
+    inp, out = sys.stdin.buffer, sys.stdout.buffer
+    while True:
+        head = inp.read(8)
+        if len(head) < 8:
+            return
+        args = pickle.loads(_read_exact(inp, struct.unpack("<Q", head)[0]))
+        try:
+            res = optimise_pose_graph(*args)
+        except Exception as e:  # noqa: BLE001 - handed back to the caller, who raises it
+            res = e
+        data = pickle.dumps(res, protocol=pickle.HIGHEST_PROTOCOL)
+        out.write(struct.pack("<Q", len(data)) + data)
+        out.flush()
+
+
 # -------------------------------------------------------------- the frontend
 @dataclass
 class _Keyframe:
@@ -604,6 +677,7 @@ class LoopClosure:
         }
         self.on_update = None  # called (from the worker) after each optimisation
         self._verifier = None
+        self._pool = None
         self._stop = False
         self._worker = threading.Thread(target=self._run, name="abot-loop", daemon=True)
         self._worker.start()
@@ -755,7 +829,19 @@ class LoopClosure:
             frames = np.asarray(self._kf_frames)
             T_kf = self._raw(frames)
             loops = [e for e in self.loops if e.i < n_kf]
-        corr, report = optimise_pose_graph(T_kf, frames, loops, self.cfg, self._step_len())
+        args = (T_kf, frames, loops, self.cfg, self._step_len())
+        corr = None
+        if self.cfg.graph_process:
+            try:
+                if self._pool is None:
+                    self._pool = _GraphProcess()
+                corr, report = self._pool.call(*args)  # waits on a pipe, without the GIL
+            except (OSError, EOFError) as e:
+                log.warning("pose-graph process failed (%s); optimising in this process from now on", e)
+                self.stats["worker_errors"] += 1
+                self.cfg.graph_process, self._pool = False, None
+        if corr is None:
+            corr, report = optimise_pose_graph(*args)
         self._corr = (corr, n_kf)  # one reference swap: readers see old or new, never half
         self.stats["optimisations"] += 1
         self.stats["optimise_ms"] += report["ms"]
@@ -866,9 +952,15 @@ class LoopClosure:
         self._worker.join()
         if self._verifier is not None:
             self._verifier.close()
+        if self._pool is not None:
+            self._pool.close()
 
     def __enter__(self):
         return self
 
     def __exit__(self, *exc):
         self.close()
+
+
+if __name__ == "__main__" and "--graph-worker" in __import__("sys").argv:
+    _graph_worker_main()

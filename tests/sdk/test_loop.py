@@ -265,3 +265,29 @@ def test_no_loop_on_a_sequence_that_never_revisits():
     r = run_loop_sequence(DEFAULT, "street", "drive", 300, seed=1_000_007, odometry="noisy")
     assert r["revisits"] == 0
     assert r["backend"]["accepted"] == 0 and r["lc"]["ate_rmse"] == pytest.approx(r["raw"]["ate_rmse"])
+
+
+def test_run_loop_closure_cli_writes_corrected_outputs(tmp_path):
+    if not (DEFAULT / "manifest.json").is_file():
+        pytest.skip("no default model package")
+    import json
+
+    from abot_edge.cli import main
+    from abot_edge.trajectory import read_tum
+
+    out = tmp_path / "run"
+    argv = ["run", "sim:loop", "--model", str(DEFAULT), "--out", str(out), "--loop-closure", "--threads", "2"]
+    assert main(argv) == 0
+    s = json.loads((out / "summary.json").read_text())
+    lc = s["loop_closure"]
+    assert lc["keyframes"] > 50 and lc["accepted"] >= 1 and lc["worker_errors"] == 0
+    t_raw, T_raw = read_tum(out / "trajectory_tum.txt")
+    t_lc, T_lc = read_tum(out / "trajectory_lc_tum.txt")
+    np.testing.assert_array_equal(t_raw, t_lc)
+    assert len(np.loadtxt(out / "trajectory_lc_kitti.txt")) == len(t_raw)
+    assert np.abs(T_lc[-1][:3, 3] - T_raw[-1][:3, 3]).max() > 1e-3  # the loop moved the end of the trajectory
+    info = json.loads((out / "loops.json").read_text())
+    assert len(info["loops"]) == lc["accepted"] and all(not e["checks"]["reasons"] for e in info["loops"])
+    assert (out / "map_lc.ply").read_bytes().startswith(b"ply\n")
+    ev = s["eval"]
+    assert ev["model_loop_closed"]["ate_rmse"] < ev["model"]["ate_rmse"]
