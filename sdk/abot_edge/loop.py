@@ -98,7 +98,7 @@ class LoopConfig:
     loop_outlier_ratio: float = 10.0  # a loop whose residual exceeds this many times the median is dropped
     queue_size: int = 8  # pending verification jobs; more are dropped (counted)
     graph_process: bool = True  # optimise in a child process (GTSAM holds the GIL while it solves)
-    worker_nice: int = 10  # the worker thread runs at a lower priority than the stream
+    worker_nice: int = 10  # where SCHED_IDLE is not available, the worker thread's nice value
 
     def __post_init__(self):
         if self.model not in ("se3", "sim3"):
@@ -313,8 +313,8 @@ def _median_depth(points: np.ndarray | None, conf: np.ndarray | None) -> float |
     """Median depth of the confident half of a point map (a scale probe)."""
     if points is None or conf is None:
         return None
-    z = points[..., 2]
-    m = (conf >= np.median(conf)) & np.isfinite(z) & (z > 1e-6)
+    z, c = points[::4, ::4, 2], conf[::4, ::4]  # a 1/16 subsample is plenty for a median
+    m = (c >= np.median(c)) & np.isfinite(z) & (z > 1e-6)
     return float(np.median(z[m])) if m.any() else None
 
 
@@ -733,10 +733,11 @@ class LoopClosure:
         self.stats["push_ms"] += 1000 * (time.perf_counter() - t0)
 
     def _sample_points(self, res, img):
+        """The confident half of the point map, thinned evenly to ``points_per_keyframe``."""
         conf = res.conf.reshape(-1)
-        ok = np.flatnonzero((conf >= np.median(conf)) & np.isfinite(res.points_cam.reshape(-1, 3)).all(1))
-        rng = np.random.default_rng(self.n_frames)
-        sel = rng.choice(ok, min(len(ok), self.cfg.points_per_keyframe), replace=False) if len(ok) else ok
+        z = res.points_cam.reshape(-1, 3)[:, 2]
+        ok = np.flatnonzero((conf >= np.median(conf[::16])) & np.isfinite(z))
+        sel = ok[:: max(1, len(ok) // self.cfg.points_per_keyframe)][: self.cfg.points_per_keyframe]
         return res.points_cam.reshape(-1, 3)[sel].astype(np.float32), img.reshape(-1, 3)[sel]
 
     def _enforce_budget(self) -> None:
@@ -759,10 +760,15 @@ class LoopClosure:
         return float(np.median(self._steps)) if self._steps else 1.0
 
     def _run(self) -> None:
+        # the worker only gets the CPU the stream leaves idle (SCHED_IDLE; else nice)
+        tid = threading.get_native_id()
         try:
-            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), self.cfg.worker_nice)
+            os.sched_setscheduler(tid, os.SCHED_IDLE, os.sched_param(0))
         except (OSError, AttributeError):
-            pass
+            try:
+                os.setpriority(os.PRIO_PROCESS, tid, self.cfg.worker_nice)
+            except (OSError, AttributeError):
+                pass
         while True:
             kid = self._jobs.get()
             try:
