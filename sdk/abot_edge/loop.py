@@ -95,6 +95,7 @@ class LoopConfig:
     loop_rot_sigma: float = 0.05  # rad
     loop_trans_sigma: float = 1.0  # median odometry steps
     loop_scale_sigma: float = 0.05  # log-scale, Sim(3) loop edges
+    loop_huber_k: float = 3.0  # Huber kernel of the final pass (whitened units)
     loop_outlier_ratio: float = 10.0  # a loop whose residual exceeds this many times the median is dropped
     queue_size: int = 8  # pending verification jobs; more are dropped (counted)
     graph_process: bool = True  # optimise in a child process (GTSAM holds the GIL while it solves)
@@ -474,8 +475,10 @@ def optimise_pose_graph(
         # gtsam's Similarity3 tangent: [w (3), u (3), lambda]
         return np.array(s + [scale] if sim3 else s, float)
 
-    def add_between(a, b, T_ab, sig, scale=1.0):
+    def add_between(a, b, T_ab, sig, scale=1.0, robust=False):
         noise = gtsam.noiseModel.Diagonal.Sigmas(sig)
+        if robust:
+            noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(cfg.loop_huber_k), noise)
         if sim3:
             graph.add(gtsam.BetweenFactorSimilarity3(key(a), key(b), sim(T_ab, scale), noise))
         else:
@@ -489,7 +492,7 @@ def optimise_pose_graph(
         add_between(k - 1, k, T_ab, sigmas(rs, ts, 0.01 * np.sqrt(n)))
     odometry = gtsam.NonlinearFactorGraph(graph)
 
-    def with_loops(keep: list[bool]):
+    def with_loops(keep: list[bool], robust: bool = False):
         nonlocal graph
         graph = gtsam.NonlinearFactorGraph(odometry)
         first = graph.size()
@@ -501,6 +504,7 @@ def optimise_pose_graph(
                     e.T_j_i,
                     sigmas(cfg.loop_rot_sigma, cfg.loop_trans_sigma * step_len, cfg.loop_scale_sigma),
                     e.scale,
+                    robust,
                 )
         return graph, first
 
@@ -508,10 +512,11 @@ def optimise_pose_graph(
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(100)
     # The first closure after a long drift lies far outside any robust
-    # kernel's basin (a Cauchy kernel weighs it to nothing and the drift
-    # stays), so: solve with plain Gaussians; then, with three loops or more,
-    # drop those whose residual is far above the others' (they disagree with
-    # the rest, the odometry included) and solve again.
+    # kernel's basin (a Cauchy kernel weighed it to nothing and the drift
+    # stayed: measured), so: solve with plain Gaussians; with three loops or
+    # more, drop those whose residual is far above the others' (they disagree
+    # with the rest, the odometry included) and solve again; then polish with
+    # a Huber kernel on the loops.
     keep = [True] * len(loops)
     g, first = with_loops(keep)
     opt = gtsam.LevenbergMarquardtOptimizer(g, init, params)
@@ -524,8 +529,13 @@ def optimise_pose_graph(
         dropped = [k for k, ok in enumerate(keep) if not ok]
         if dropped:
             g, first = with_loops(keep)
-            opt = gtsam.LevenbergMarquardtOptimizer(g, init, params)
-            res = opt.optimize()
+            res = gtsam.LevenbergMarquardtOptimizer(g, init, params).optimize()
+    if loops:
+        # polish from the Gaussian solution with a Huber kernel on the loops:
+        # inside its basin now, it only tempers loops that still pull hard
+        g, first = with_loops(keep, robust=True)
+        opt = gtsam.LevenbergMarquardtOptimizer(g, res, params)
+        res = opt.optimize()
     out = np.empty_like(T_kf)
     for k in range(N):
         v = res.atSimilarity3(key(k)) if sim3 else res.atPose3(key(k))
