@@ -81,6 +81,7 @@ def evaluate_sequence(
     height: int = 280,
     vo: bool = True,
     recon_every: int = 0,
+    refiner: bool = True,
 ) -> dict:
     """One held-out sequence. ``recon_every=n`` also scores the dense points of
     every n-th frame (rendered at the package resolution so pixels correspond)."""
@@ -94,7 +95,9 @@ def evaluate_sequence(
     T_gt = cam.poses
     t = cam.times
     pred_pts = []
-    with StreamingReconstructor(model_dir, pose_only=not recon_every, dense_every=max(1, recon_every)) as rec:
+    with StreamingReconstructor(
+        model_dir, pose_only=not recon_every, dense_every=max(1, recon_every), refiner=refiner
+    ) as rec:
         T_est = []
         for i, (img, ti) in enumerate(zip(images, t, strict=True)):
             r = rec.step(img, timestamp=float(ti))
@@ -127,17 +130,36 @@ def evaluate_sequence(
 
 
 def heldout_table(
-    model_dir, n_frames: int = 150, seeds: int = 1, vo: bool = True, sequences=HELDOUT, recon_every: int = 0
+    model_dir,
+    n_frames: int = 150,
+    seeds: int = 1,
+    vo: bool = True,
+    sequences=HELDOUT,
+    recon_every: int = 0,
+    refiner: bool = True,
 ) -> dict:
     rows = []
     for k, (scene, traj) in enumerate(sequences):
         for s in range(seeds):
             rows.append(
                 evaluate_sequence(
-                    model_dir, scene, traj, n_frames, HELDOUT_SEED_BASE + 100 * k + s, vo=vo, recon_every=recon_every
+                    model_dir,
+                    scene,
+                    traj,
+                    n_frames,
+                    HELDOUT_SEED_BASE + 100 * k + s,
+                    vo=vo,
+                    recon_every=recon_every,
+                    refiner=refiner,
                 )
             )
     methods = [m for m in ("model", "constant_velocity", "classical_vo") if m in rows[0]]
     mean = {m: {k: float(np.mean([r[m][k] for r in rows])) for k in ("ate_rmse", "rpe_t", "rpe_r")} for m in methods}
     beats_cv = {k: mean["model"][k] < mean["constant_velocity"][k] for k in ("ate_rmse", "rpe_t", "rpe_r")}
-    return {"model_dir": str(model_dir), "rows": rows, "mean": mean, "model_beats_constant_velocity": beats_cv}
+    return {
+        "model_dir": str(model_dir),
+        "refiner": refiner,
+        "rows": rows,
+        "mean": mean,
+        "model_beats_constant_velocity": beats_cv,
+    }

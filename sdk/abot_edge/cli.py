@@ -527,7 +527,12 @@ def cmd_heldout(args) -> int:
     from abot_devices.heldout import heldout_table
 
     res = heldout_table(
-        args.model, n_frames=args.frames, seeds=args.seeds, vo=not args.no_vo, recon_every=args.recon_every
+        args.model,
+        n_frames=args.frames,
+        seeds=args.seeds,
+        vo=not args.no_vo,
+        recon_every=args.recon_every,
+        refiner=not args.no_refiner,
     )
     return _emit(res, args.out)
 
@@ -723,6 +728,7 @@ def build_parser() -> argparse.ArgumentParser:
     ho.add_argument("--frames", type=int, default=150)
     ho.add_argument("--seeds", type=int, default=1)
     ho.add_argument("--no-vo", action="store_true")
+    ho.add_argument("--no-refiner", action="store_true", help="run the package without its refiner (ablation)")
     ho.add_argument("--recon-every", type=int, default=0, help="also score dense points every N-th frame")
     ho.add_argument("--out", default=None)
     ho.set_defaults(fn=cmd_heldout)

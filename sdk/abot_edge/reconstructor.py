@@ -163,7 +163,9 @@ class StreamingReconstructor:
 
     ``provider``: cpu | cuda | tensorrt | migraphx | rocm. ``pose_only`` skips
     the dense head; ``dense_every=n`` runs it on every n-th frame. ``color``
-    says what the frames are (rgb, bgr, gray). Memory is fixed at
+    says what the frames are (rgb, bgr, gray); ``refiner=False`` skips the
+    rotation refiner; ``descriptors=True`` fills ``FrameResult.descriptor``
+    (loop closure). Memory is fixed at
     construction: nothing grows with the length of the stream.
     """
 
@@ -181,6 +183,7 @@ class StreamingReconstructor:
         verify_checksums: bool = True,
         device_buffers: str | None = "auto",
         descriptors: bool = False,
+        refiner: bool = True,
     ):
         if dense_every < 1:
             raise ValueError(f"{dense_every=} must be >= 1")
@@ -198,7 +201,8 @@ class StreamingReconstructor:
         self._enc = _Bound(g["encoder"].path, self.rc)
         self._dec = _Bound(g["decoder_step"].path, self.rc)
         self._dense = None if pose_only else _Bound(g["dense_head"].path, self.rc)
-        self._ref = _Bound(g["refiner"].path, self.rc) if pkg.has_refiner else None
+        # refiner=False runs the package without its rotation refiner (ablations, A/B)
+        self._ref = _Bound(g["refiner"].path, self.rc) if pkg.has_refiner and refiner else None
         # Where the cache and the dense tokens live: "cuda" when the CUDA or
         # TensorRT provider is really active (nothing crosses the bus per
         # frame), host numpy otherwise. "cpu" forces the DeviceBuffer code

@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 from abot_edge import InputError, KVRing, ProviderError, StreamingReconstructor
 from abot_edge.runtime import RuntimeConfig, resolve_providers
+from abot_edge.se3 import so3_exp
 
 
 @pytest.fixture
@@ -51,6 +52,24 @@ def test_pose_only_matches_full_poses(tiny_package, frames):
             a, b = full.step(f), po.step(f)
             np.testing.assert_array_equal(a.T_world_cam, b.T_world_cam)
             assert b.points_cam is None and b.conf is None
+
+
+def test_refiner_off_descriptor_and_dense_override(tiny_package, frames):
+    with (
+        StreamingReconstructor(tiny_package, descriptors=True) as on,
+        StreamingReconstructor(tiny_package, refiner=False, dense_every=100) as off,
+    ):
+        for k, f in enumerate(frames[:6]):
+            a, b = on.step(f), off.step(f, dense=k == 4)
+            assert a.descriptor.shape == (on._tokens.shape[-1],) and np.isfinite(a.descriptor).all()
+            assert b.descriptor is None and b.dw is None and (b.points_cam is not None) == (k == 4)  # the override wins
+            if k:
+                # same decoder output; the refiner's residual is the whole difference
+                R_off = b.T_prev_cur[:3, :3]
+                np.testing.assert_allclose(a.T_prev_cur[:3, :3], R_off @ so3_exp(a.dw), atol=1e-6)
+            else:
+                assert a.dw is None
+        assert "refiner" in on.graph_latency_ms() and "refiner" not in off.graph_latency_ms()
 
 
 def test_dense_every(tiny_package, frames):
