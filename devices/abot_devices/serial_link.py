@@ -199,6 +199,8 @@ class SerialOdometrySink:
         return encode(f)
 
     def _run(self) -> None:
+        import termios
+
         import serial
 
         while True:
@@ -224,7 +226,8 @@ class SerialOdometrySink:
                     self.stats["sent"] += 1
                     self.seq += 1
                     break
-                except (serial.SerialException, OSError) as e:
+                except (serial.SerialException, OSError, termios.error) as e:
+                    # a vanished tty fails tcdrain with termios.error, which is not an OSError
                     log.warning("serial write failed (%s); reconnecting", e)
                     self.stats["write_errors"] += 1
                     try:

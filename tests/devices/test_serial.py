@@ -114,6 +114,7 @@ def test_full_queue_drops_oldest_and_counts(rng):
     sink._stop = True
 
 
+@pytest.mark.filterwarnings("error::pytest.PytestUnhandledThreadExceptionWarning")  # the sink thread must live
 def test_port_disappears_and_comes_back(tmp_path, rng):
     link = tmp_path / "robot"
     m1, p1, s1 = _pty()
