@@ -570,6 +570,7 @@ def cmd_loop_bench(args) -> int:
     off = clean(run_loop_sequence(args.model, "loop", odometry="model", loop=False, **kw))
     on = clean(run_loop_sequence(args.model, "loop", odometry="model", loop=True, **kw))
     noisy = clean(run_loop_sequence(args.model, "loop", odometry="noisy", inject_wrong=True, **kw))
+    room = clean(run_loop_sequence(args.model, "room", "handheld", odometry="noisy", **kw))
     street = clean(run_loop_sequence(args.model, "street", "drive", seed=1_000_007, odometry="noisy", **kw))
     lat = {k: on["latency_ms"][k] / off["latency_ms"][k] for k in ("mean", "median", "p95")}
     res = {
@@ -580,10 +581,12 @@ def cmd_loop_bench(args) -> int:
         "latency_ratio_on_off": lat,
         "model_odometry": on,
         "noisy_odometry": noisy,
+        "noisy_odometry_room_handheld": room,
         "never_revisits": street,
         "ate_drop": {
             "model_odometry": 1 - on["lc"]["ate_rmse"] / on["raw"]["ate_rmse"],
             "noisy_odometry": 1 - noisy["lc"]["ate_rmse"] / noisy["raw"]["ate_rmse"],
+            "noisy_odometry_room_handheld": 1 - room["lc"]["ate_rmse"] / room["raw"]["ate_rmse"],
         },
     }
     return _emit(res, args.out)
