@@ -428,7 +428,12 @@ def cmd_train(args) -> int:
     seed_base = int(args.data.split(":", 1)[1]) if ":" in args.data else 0
     out = Path(args.out)
     resume = (out / "last" / "state.json").is_file()
-    model, info = make_model(get_config(args.config), None if resume else args.init, args.init_pi3, args.seed)
+    if args.reinit and not args.init:
+        raise AbotEdgeError("--reinit needs --init CKPT (it re-initialises part of a trained model)")
+    reinit_groups = [g for g in (args.reinit or "").split(",") if g]
+    model, info = make_model(
+        get_config(args.config), None if resume else args.init, args.init_pi3, args.seed, reinit_groups
+    )
     if resume:
         from abot_export.checkpoint import load_checkpoint
 
@@ -708,6 +713,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--device", default="cpu")
     t.add_argument("--adjacent-only", action="store_true", help="ablation: adjacent-pair pose loss only")
     t.add_argument("--cpu-bf16", action="store_true")
+    t.add_argument(
+        "--reinit", default=None, help="with --init: fresh weights for these groups (comma list of pose, refiner)"
+    )
     t.set_defaults(fn=cmd_train)
 
     sl = sub.add_parser("serial-listen", help="decode abot odometry frames from a port (robot-side reference)")

@@ -216,3 +216,27 @@ def test_collate_shapes(clips):
     assert c["images"].shape == (1, 5, 3, CFG.img_h, CFG.img_w) and c["images"].max() <= 1
     assert c["depth"].shape == (1, 5, CFG.img_h, CFG.img_w) and c["T_world_cam"].dtype == torch.float64
     assert collate  # re-exported for dataset authors
+
+
+def test_reinit_replaces_only_the_pose_path_and_logs_collapse(tmp_path, clips):
+    from abot_export.checkpoint import save_checkpoint
+    from abot_export.train.trainer import REINIT_GROUPS, compute_losses, make_model
+
+    trained = build_model(CFG, seed=1)
+    with torch.no_grad():
+        for p in trained.parameters():
+            p.add_(0.01)  # anything a fresh init is not
+    save_checkpoint(trained, tmp_path / "ckpt.safetensors")
+    model, info = make_model(CFG, str(tmp_path / "ckpt.safetensors"), None, seed=5, reinit_groups=["pose"])
+    fresh, old = build_model(CFG, seed=5).state_dict(), trained.state_dict()
+    prefixes = REINIT_GROUPS["pose"]
+    n_pose = 0
+    for k, v in model.state_dict().items():
+        if k.startswith(prefixes):
+            n_pose += 1
+            assert torch.equal(v, fresh[k]), k
+        else:
+            assert torch.equal(v, old[k]), k
+    assert n_pose == info["reinit"]["tensors"] > 10
+    res = compute_losses(model, clips[0], TrainConfig())
+    assert 0 <= float(res["z_rel_std"]) < 10

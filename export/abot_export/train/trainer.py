@@ -94,6 +94,10 @@ def compute_losses(model: ABotRecon, batch: dict, tc: TrainConfig) -> dict[str, 
     res["pts"] = L.point_loss(pts, pts_gt, valid)
     res["normal"] = L.normal_loss(pts, pts_gt, valid)
     res["smooth"] = L.smooth_loss(out["dw"].float())
+    # collapse detector: how much the per-frame pose descriptor moves within a
+    # clip, relative to its size (a pose path that ignores the images reads ~0)
+    z = out["z"].detach().float()
+    res["z_rel_std"] = (z.std(dim=1).mean() / z.abs().mean().clamp_min(1e-12)).detach()
     total = tc.w_pose * res["pose"].float() + tc.w_pts * res["pts"] + tc.w_normal * res["normal"]
     if tc.stage == "II":
         total = total + tc.w_smooth * res["smooth"]
@@ -250,10 +254,32 @@ class _DDPModelView:
         return self._ddp(images, refine=refine)
 
 
-def make_model(cfg: ModelConfig, init: str | None, init_pi3: str | None, seed: int) -> tuple[ABotRecon, dict]:
+REINIT_GROUPS = {
+    # the pose path: camera token -> camera decoder -> phi_desc -> pose head -> fc_rot / fc_t
+    "pose": ("camera_token", "camera_decoder.", "camera_head.", "pose_head."),
+    "refiner": ("refiner.",),
+}
+
+
+def reinit(model: ABotRecon, groups: list[str], seed: int) -> list[str]:
+    """Give the named parameter groups a fresh training init (the rest keeps
+    its weights): e.g. a pose path that collapsed on top of a trunk that learned."""
+    prefixes = tuple(p for g in groups for p in REINIT_GROUPS[g])
+    fresh = build_model(model.cfg, seed=seed).state_dict()
+    state = model.state_dict()
+    names = [k for k in state if k.startswith(prefixes)]
+    model.load_state_dict({**state, **{k: fresh[k] for k in names}})
+    return names
+
+
+def make_model(
+    cfg: ModelConfig, init: str | None, init_pi3: str | None, seed: int, reinit_groups: list[str] | None = None
+) -> tuple[ABotRecon, dict]:
     if init:
         p = Path(init)
         model, extra = load_checkpoint(p / "ema.safetensors" if p.is_dir() else p)
+        if reinit_groups:
+            extra["reinit"] = {"groups": reinit_groups, "tensors": len(reinit(model, reinit_groups, seed))}
         return model, {"init": str(init), **extra}
     model = build_model(cfg, seed=seed)
     info = {}
