@@ -60,6 +60,27 @@ def classical_vo(images: list[np.ndarray], K: np.ndarray) -> np.ndarray:
     return np.stack(T)
 
 
+def pose_response(T_est: np.ndarray, T_gt: np.ndarray) -> dict:
+    """Does the model respond to the images? Per-frame relative rotations
+    (rotation vectors, deg) of the estimate against the truth: their spread
+    ratio (0 = a constant output, 1 = as lively as the truth) and correlation;
+    the mean cosine between estimated and true translation directions."""
+    from abot_edge.se3 import inv_T
+
+    def rel(T):
+        R = [inv_T(T[i - 1]) @ T[i] for i in range(1, len(T))]
+        return np.degrees([so3_log(r[:3, :3]) for r in R]), np.array([r[:3, 3] for r in R])
+
+    (we, te), (wg, tg) = rel(T_est), rel(T_gt)
+    live = wg.std(0) > 1e-3  # axes the truth turns about
+    # per-axis deviations from the mean rotation rate: a constant output has none
+    a, b = (we[:, live] - we[:, live].mean(0)).ravel(), (wg[:, live] - wg[:, live].mean(0)).ravel()
+    lively = b.std() > 1e-12 and a.std() > 1e-6 * b.std()  # rounding noise is no response
+    corr = float(np.corrcoef(a, b)[0, 1]) if lively else 0.0
+    cos = np.sum(te * tg, 1) / np.maximum(np.linalg.norm(te, axis=1) * np.linalg.norm(tg, axis=1), 1e-12)
+    return {"rot_std_ratio": float(a.std() / max(b.std(), 1e-12)), "rot_corr": corr, "trans_dir_cos": float(cos.mean())}
+
+
 def gt_world_points(cam: SimCamera, i: int) -> np.ndarray:
     """Ground-truth world points of frame i's pixels ``[H, W, 3]`` (NaN where no surface)."""
     f = cam.frame_with_gt(i)
@@ -113,6 +134,7 @@ def evaluate_sequence(
     ):
         r = evaluate(t, T_gt, t, T, "sim3", deltas=(1,), max_diff=1e-6)
         row[name] = {k: r[k] for k in keep}
+        row[name]["response"] = pose_response(T, T_gt)
     if pred_pts:
         from abot_edge.recon_metrics import recon_metrics
 
@@ -155,6 +177,11 @@ def heldout_table(
             )
     methods = [m for m in ("model", "constant_velocity", "classical_vo") if m in rows[0]]
     mean = {m: {k: float(np.mean([r[m][k] for r in rows])) for k in ("ate_rmse", "rpe_t", "rpe_r")} for m in methods}
+    for m in methods:
+        mean[m]["response"] = {
+            k: float(np.mean([r[m]["response"][k] for r in rows]))
+            for k in ("rot_std_ratio", "rot_corr", "trans_dir_cos")
+        }
     beats_cv = {k: mean["model"][k] < mean["constant_velocity"][k] for k in ("ate_rmse", "rpe_t", "rpe_r")}
     return {
         "model_dir": str(model_dir),

@@ -8,7 +8,7 @@ def test_heldout_table_structure(tiny_package):
     res = heldout_table(tiny_package, n_frames=12, sequences=(("street", "drive"), ("room", "handheld")), recon_every=6)
     assert len(res["rows"]) == 2 and {r["seed"] for r in res["rows"]} >= {HELDOUT_SEED_BASE}
     for m in ("model", "constant_velocity", "classical_vo"):
-        assert set(res["mean"][m]) == {"ate_rmse", "rpe_t", "rpe_r"}
+        assert set(res["mean"][m]) == {"ate_rmse", "rpe_t", "rpe_r", "response"}
     assert set(res["model_beats_constant_velocity"]) == {"ate_rmse", "rpe_t", "rpe_r"}
     rc = res["rows"][0]["recon"]
     assert 0 <= rc["f1"] <= 1 and rc["chamfer"] > 0
@@ -22,3 +22,14 @@ def test_classical_vo_tracks_a_turning_walk():
     cv = evaluate(cam.times, cam.poses, cam.times, constant_velocity(cam.poses), "sim3", deltas=(1,), max_diff=1e-6)
     assert vo["rpe_r"] < cv["rpe_r"]  # the classical baseline is a real one
     assert np.isfinite(vo["ate_rmse"])
+
+
+def test_pose_response_tells_a_constant_output_from_a_live_one():
+    from abot_devices.heldout import pose_response
+
+    cam = SimCamera("room", "handheld", n_frames=40, seed=HELDOUT_SEED_BASE + 3)
+    T = cam.poses
+    live = pose_response(T, T)
+    assert live["rot_std_ratio"] == np.float64(1.0) and live["rot_corr"] > 0.999 and live["trans_dir_cos"] > 0.999
+    const = pose_response(constant_velocity(T), T)  # the same step every frame
+    assert const["rot_std_ratio"] < 1e-6 and const["rot_corr"] == 0.0
