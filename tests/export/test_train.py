@@ -240,3 +240,14 @@ def test_reinit_replaces_only_the_pose_path_and_logs_collapse(tmp_path, clips):
     assert n_pose == info["reinit"]["tensors"] > 10
     res = compute_losses(model, clips[0], TrainConfig())
     assert 0 <= float(res["z_rel_std"]) < 10
+
+
+def test_normalise_clip_mean_depth_one_and_sky_only_clip_kept_in_metres():
+    g = torch.Generator().manual_seed(0)
+    pts = torch.rand(2, 3, 8, 10, 3, generator=g) + torch.tensor([0.0, 0.0, 2.0])
+    valid = torch.ones(2, 3, 8, 10)
+    valid[1] = 0  # the second clip sees only sky
+    T = _rand_T(g, 6).view(2, 3, 4, 4)
+    p, Tn, scale = L.normalise_clip(pts, valid, T)
+    assert abs(float((p[0, ..., 2]).mean()) - 1.0) < 1e-5
+    assert float(scale[1]) == 1.0 and torch.allclose(Tn[1], T[1])

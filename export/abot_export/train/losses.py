@@ -115,8 +115,11 @@ def normalise_clip(points_gt, valid, T_world_cam):
     """Scale-normalise a clip so the mean valid depth is 1 (Pi3/DUSt3R style);
     translations scale with it. Returns points, poses, per-clip scale ``[B]``."""
     z = points_gt[..., 2]
-    scale = (z * valid).flatten(1).sum(1) / valid.flatten(1).sum(1).clamp_min(1)  # [B]
-    scale = scale.clamp_min(1e-3)
+    n_valid = valid.flatten(1).sum(1)
+    scale = (z * valid).flatten(1).sum(1) / n_valid.clamp_min(1)  # [B]
+    # a clip that sees (almost) nothing but sky has no depth to normalise by:
+    # keep its metres (dividing by the 1e-3 floor made translation losses of ~900)
+    scale = torch.where(n_valid >= 0.01 * valid[0].numel(), scale.clamp_min(1e-3), torch.ones_like(scale))
     pts = points_gt / scale[:, None, None, None, None]
     T = T_world_cam.clone()
     T[..., :3, 3] = T[..., :3, 3] / scale[:, None, None]
