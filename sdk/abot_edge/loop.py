@@ -97,7 +97,7 @@ class LoopConfig:
     loop_scale_sigma: float = 0.05  # log-scale, Sim(3) loop edges
     loop_huber_k: float = 3.0  # Huber kernel of the final pass (whitened units)
     loop_outlier_ratio: float = 10.0  # a loop whose residual exceeds this many times the median is dropped
-    queue_size: int = 8  # pending verification jobs; more are dropped (counted)
+    queue_size: int = 8  # pending queries; when full the oldest is dropped (counted)
     graph_process: bool = True  # optimise in a child process (GTSAM holds the GIL while it solves)
     worker_nice: int = 10  # where SCHED_IDLE is not available, the worker thread's nice value
 
@@ -729,10 +729,7 @@ class LoopClosure:
                     self.stats["keyframes"] += 1
                     self._enforce_budget()
                 self._anchor[n] = kid
-                try:
-                    self._jobs.put_nowait(kid)
-                except queue.Full:
-                    self.stats["jobs_dropped"] += 1
+                self._enqueue(kid)
             else:
                 is_kf = False
         if not is_kf:
@@ -741,6 +738,21 @@ class LoopClosure:
         del self._recent[: -max(self.cfg.context, 1)]
         self.n_frames = n + 1
         self.stats["push_ms"] += 1000 * (time.perf_counter() - t0)
+
+    def _enqueue(self, kid: int) -> None:
+        """Queue a keyframe's query; when the worker is behind, the oldest
+        pending query goes (counted): a revisit is happening now, not then."""
+        while True:
+            try:
+                self._jobs.put_nowait(kid)
+                return
+            except queue.Full:
+                try:
+                    self._jobs.get_nowait()
+                    self._jobs.task_done()
+                    self.stats["jobs_dropped"] += 1
+                except queue.Empty:
+                    pass
 
     def _sample_points(self, res, img):
         """The confident half of the point map, thinned evenly to ``points_per_keyframe``."""
