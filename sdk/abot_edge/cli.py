@@ -449,6 +449,8 @@ def cmd_train(args) -> int:
         ckpt_every=args.ckpt_every,
         adjacent_only=args.adjacent_only,
         cpu_bf16=args.cpu_bf16,
+        weight_decay=args.weight_decay,
+        w_pose=args.w_pose,
     )
     torch.manual_seed(args.seed + int(os.environ.get("RANK", 0)))
     if int(os.environ.get("WORLD_SIZE", 1)) > 1:
@@ -713,6 +715,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--device", default="cpu")
     t.add_argument("--adjacent-only", action="store_true", help="ablation: adjacent-pair pose loss only")
     t.add_argument("--cpu-bf16", action="store_true")
+    t.add_argument("--weight-decay", type=float, default=0.05, help="AdamW decoupled weight decay")
+    t.add_argument("--w-pose", type=float, default=1.0, help="weight of the pose loss against points and normals")
     t.add_argument(
         "--reinit", default=None, help="with --init: fresh weights for these groups (comma list of pose, refiner)"
     )
