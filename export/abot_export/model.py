@@ -253,6 +253,16 @@ class ABotRecon(nn.Module):
         nn.init.normal_(enc.register_tokens, std=1e-6)
         nn.init.normal_(self.register_token, std=1e-6)
         nn.init.normal_(self.camera_token, std=0.02)
+        # Plain (non-residual) MLP chains get a variance-preserving He init: with
+        # the ViT std 0.02 the 6 Linear layers from z to fc_rot/fc_t shrank the
+        # signal ~1e-4x, so the pose came out constant and the pose loss's
+        # gradient reached z at 5e-6 of its size at rot9 (measured): the trained
+        # pose path collapsed to a constant motion.
+        for mlp in self._plain_mlps():
+            for m in mlp.modules():
+                if isinstance(m, nn.Linear):
+                    nn.init.kaiming_normal_(m.weight, nonlinearity="relu")
+                    nn.init.zeros_(m.bias)
         # adjacent frames barely move: start the relative pose at the identity
         with torch.no_grad():
             self.camera_head.fc_rot.bias.copy_(torch.eye(3).flatten())
@@ -260,6 +270,13 @@ class ABotRecon(nn.Module):
             self.camera_head.fc_t.weight.mul_(0.1)
             if self.refiner is not None:  # and the refiner at a zero residual
                 self.refiner.phi_o[-1].weight.mul_(0.1)
+
+    def _plain_mlps(self) -> list[nn.Module]:
+        mlps = [self.pose_head.proj, self.camera_head.more_mlps]
+        if self.refiner is not None:
+            r = self.refiner
+            mlps += [r.phi_m, r.phi_v, r.phi_fuse, r.phi_o]
+        return mlps
 
     # -------------------------------------------------------------- per frame
     def encode(
