@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 from abot_edge import StreamingReconstructor
 from abot_edge.metrics import constant_velocity, evaluate
-from abot_edge.se3 import make_T, so3_log
+from abot_edge.se3 import make_T, relative_steps, so3_log
 
 from .sim import SimCamera
 
@@ -65,11 +65,10 @@ def pose_response(T_est: np.ndarray, T_gt: np.ndarray) -> dict:
     (rotation vectors, deg) of the estimate against the truth: their spread
     ratio (0 = a constant output, 1 = as lively as the truth) and correlation;
     the mean cosine between estimated and true translation directions."""
-    from abot_edge.se3 import inv_T
 
     def rel(T):
-        R = [inv_T(T[i - 1]) @ T[i] for i in range(1, len(T))]
-        return np.degrees([so3_log(r[:3, :3]) for r in R]), np.array([r[:3, 3] for r in R])
+        S = relative_steps(T)
+        return np.degrees([so3_log(R) for R in S[:, :3, :3]]), S[:, :3, 3]
 
     (we, te), (wg, tg) = rel(T_est), rel(T_gt)
     live = wg.std(0) > 1e-3  # axes the truth turns about

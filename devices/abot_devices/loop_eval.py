@@ -17,7 +17,7 @@ import numpy as np
 from abot_edge import StreamingReconstructor
 from abot_edge.loop import LoopClosure, LoopConfig
 from abot_edge.metrics import evaluate
-from abot_edge.se3 import PoseChain, inv_T, make_T, so3_exp
+from abot_edge.se3 import PoseChain, make_T, relative_steps, so3_exp
 
 from .sim import SimCamera
 
@@ -31,8 +31,7 @@ def noisy_steps(T_gt: np.ndarray, unit: float, noise: dict, seed: int) -> list[n
     (``rot_sigma_deg``) and translation noise (``trans_sigma`` of the step)."""
     rng = np.random.default_rng(seed)
     out = []
-    for k in range(1, len(T_gt)):
-        rel = inv_T(T_gt[k - 1]) @ T_gt[k]
+    for k, rel in enumerate(relative_steps(T_gt), start=1):
         w = np.radians(noise["rot_sigma_deg"]) * rng.standard_normal(3)
         w[1] += np.radians(noise["yaw_deg"])
         t = rel[:3, 3] / unit * (1 + noise["scale"]) ** k
@@ -86,10 +85,9 @@ def run_loop_sequence(
             est.append(r.T_world_cam)
         wrong = None
         if lc is not None:
-            lc.drain()
+            lc.drain()  # every queued verification done before the figures are read
             if inject_wrong:
                 wrong = inject_wrong_candidate(lc, T_gt)
-            lc.close()
     finally:
         if lc is not None:
             lc.close(drain=False)

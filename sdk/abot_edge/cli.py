@@ -94,11 +94,12 @@ def run_stream(args) -> dict:
     lc = None
     if loop:
         from .loop import LoopClosure, LoopConfig
+        from .runtime import PROVIDERS
 
         lc = LoopClosure(
             args.model,
             LoopConfig(model=args.lc_model, budget_mb=args.lc_budget_mb, kf_every=args.lc_keyframe_every),
-            provider=rec.provider_active.replace("ExecutionProvider", "").lower(),
+            provider={ep: name for name, ep in PROVIDERS.items()}.get(rec.provider_active, "cpu"),
         )
         # the corrected trajectory is rewritten (atomically) after every optimisation
         lc.on_update = lambda lc_: lc_.write(out, with_map=False)

@@ -56,7 +56,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import AbotEdgeError
-from .se3 import inv_T, so3_log
+from .se3 import inv_T, relative_steps, so3_exp, so3_log
 
 log = logging.getLogger(__name__)
 
@@ -214,11 +214,15 @@ class PlaceIndex:
 
 
 # --------------------------------------------------------------- verification
+def _centred_pixels(H: int, W: int) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel-centre coordinates relative to the image centre (the principal point)."""
+    return np.meshgrid(np.arange(W) + 0.5 - W / 2, np.arange(H) + 0.5 - H / 2)
+
+
 def focal_from_points(points: np.ndarray, mask: np.ndarray) -> float:
     """Least-squares focal length (pixels) of a camera-frame point map with
     the principal point at the image centre."""
-    H, W = points.shape[:2]
-    u, v = np.meshgrid(np.arange(W) + 0.5 - W / 2, np.arange(H) + 0.5 - H / 2)
+    u, v = _centred_pixels(*points.shape[:2])
     z = points[..., 2]
     m = mask & (z > 1e-6)
     if m.sum() < 16:
@@ -231,21 +235,27 @@ def points_on_rays(z: np.ndarray, focal: float) -> np.ndarray:
     """Camera-frame points from a depth map and a pinhole (principal point at
     the centre): the model's depth placed on the rays PnP assumes. (The
     model's own x, y scatter ~10 px off the rays of its fitted focal.)"""
-    H, W = z.shape
-    u, v = np.meshgrid(np.arange(W) + 0.5 - W / 2, np.arange(H) + 0.5 - H / 2)
+    u, v = _centred_pixels(*z.shape)
     return np.stack([u / focal * z, v / focal * z, z], -1).astype(np.float32)
 
 
 def photometric_check(
-    img_i: np.ndarray, img_j: np.ndarray, points_i: np.ndarray, conf_i: np.ndarray, T_j_i: np.ndarray, conf_min: float
+    img_i: np.ndarray,
+    img_j: np.ndarray,
+    points_i: np.ndarray,
+    conf_i: np.ndarray,
+    T_j_i: np.ndarray,
+    conf_min: float,
+    focal: float | None = None,
 ) -> dict:
-    """Frame i's points moved into j and projected: NCC of the intensities
-    there against frame i's own, and the share that lands inside j."""
+    """Frame i's points moved into j and projected (pinhole ``focal``, fitted
+    to the points when not given): NCC of the intensities there against frame
+    i's own, and the share that lands inside j."""
     import cv2
 
     H, W = points_i.shape[:2]
     mask = (conf_i >= conf_min) & np.isfinite(points_i).all(-1)
-    f = focal_from_points(points_i, mask)
+    f = focal_from_points(points_i, mask) if focal is None else focal
     if not np.isfinite(f) or f <= 0:
         return {"ncc": -1.0, "overlap": 0.0, "focal": f}
     X = points_i.reshape(-1, 3) @ T_j_i[:3, :3].T + T_j_i[:3, 3]
@@ -254,8 +264,7 @@ def photometric_check(
     u = (f * X[:, 0] / zs + W / 2 - 0.5).reshape(H, W).astype(np.float32)
     v = (f * X[:, 1] / zs + H / 2 - 0.5).reshape(H, W).astype(np.float32)
     inside = mask & (z.reshape(H, W) > 1e-6) & (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
-    gray = lambda im: cv2.cvtColor(np.ascontiguousarray(im), cv2.COLOR_RGB2GRAY).astype(np.float32)  # noqa: E731
-    gi, gj = gray(img_i), gray(img_j)
+    gi, gj = _gray(img_i).astype(np.float32), _gray(img_j).astype(np.float32)
     warped = cv2.remap(gj, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     overlap = float(inside.sum() / max(mask.sum(), 1))
     if inside.sum() < 64:
@@ -416,7 +425,7 @@ class LoopVerifier:
                 reasons.append("translation disagreement")
             # both directions measure the same edge: average them
             T = _average_T(Tp_j_i, inv_T(Tb))
-        photo = photometric_check(imgs_i[-1], imgs_j[-1], pts_i, conf_i, T, 0.5 * float(np.median(conf_i)))
+        photo = photometric_check(imgs_i[-1], imgs_j[-1], pts_i, conf_i, T, 0.5 * float(np.median(conf_i)), f_i)
         checks.update(ncc=photo["ncc"], overlap=photo["overlap"])
         if photo["ncc"] < cfg.min_ncc:
             reasons.append("photometric")
@@ -432,8 +441,6 @@ class LoopVerifier:
 
 
 def _average_T(A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    from .se3 import so3_exp
-
     T = np.eye(4)
     T[:3, :3] = A[:3, :3] @ so3_exp(0.5 * so3_log(A[:3, :3].T @ B[:3, :3]))
     T[:3, 3] = 0.5 * (A[:3, 3] + B[:3, 3])
@@ -484,8 +491,7 @@ def optimise_pose_graph(
         else:
             graph.add(gtsam.BetweenFactorPose3(key(a), key(b), pose(T_ab), noise))
 
-    for k in range(1, N):
-        T_ab = inv_T(T_kf[k - 1]) @ T_kf[k]
+    for k, T_ab in enumerate(relative_steps(T_kf), start=1):
         n = max(int(frames[k] - frames[k - 1]), 1)
         rs = cfg.odom_rot_sigma * np.sqrt(n)
         ts = cfg.odom_trans_sigma * max(np.linalg.norm(T_ab[:3, 3]), 0.2 * step_len * n) + 1e-6
@@ -688,6 +694,7 @@ class LoopClosure:
         self.on_update = None  # called (from the worker) after each optimisation
         self._verifier = None
         self._pool = None
+        self._graph_in_process = False  # set when the child process failed (the config is the caller's)
         self._stop = False
         self._worker = threading.Thread(target=self._run, name="abot-loop", daemon=True)
         self._worker.start()
@@ -859,7 +866,7 @@ class LoopClosure:
             loops = [e for e in self.loops if e.i < n_kf]
         args = (T_kf, frames, loops, self.cfg, self._step_len())
         corr = None
-        if self.cfg.graph_process:
+        if self.cfg.graph_process and not self._graph_in_process:
             try:
                 if self._pool is None:
                     self._pool = _GraphProcess()
@@ -867,7 +874,7 @@ class LoopClosure:
             except (OSError, EOFError) as e:
                 log.warning("pose-graph process failed (%s); optimising in this process from now on", e)
                 self.stats["worker_errors"] += 1
-                self.cfg.graph_process, self._pool = False, None
+                self._pool, self._graph_in_process = None, True
         if corr is None:
             corr, report = optimise_pose_graph(*args)
         self._corr = (corr, n_kf)  # one reference swap: readers see old or new, never half
@@ -897,7 +904,7 @@ class LoopClosure:
             ok = a >= 0
             kf = np.asarray(self._kf_frames[:m])
             # frame -> its keyframe: corrected_kf @ raw_kf^-1 @ raw_frame (a similarity under sim3)
-            delta = np.einsum("nij,njk->nik", corr, np.linalg.inv(self._raw(kf)))
+            delta = np.einsum("nij,njk->nik", corr, inv_T(self._raw(kf)))
             M = np.einsum("nij,njk->nik", delta[a[ok]], T[ok])
             s = np.cbrt(np.linalg.det(M[:, :3, :3]))
             M[:, :3, :3] /= s[:, None, None]

@@ -70,6 +70,11 @@ def inv_T(T: np.ndarray) -> np.ndarray:
     return out
 
 
+def relative_steps(T: np.ndarray) -> np.ndarray:
+    """Consecutive relative poses ``T_{k-1}^-1 T_k`` of a trajectory ``[N, 4, 4]`` -> ``[N-1, 4, 4]``."""
+    return inv_T(T[:-1]) @ np.asarray(T[1:], dtype=np.float64)
+
+
 def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     """``T [4, 4]``, points ``[..., 3]`` -> ``[..., 3]`` (float32 out for maps)."""
     R, t = T[:3, :3].astype(np.float32), T[:3, 3].astype(np.float32)

@@ -4,6 +4,7 @@ from abot_edge.se3 import (
     inv_T,
     make_T,
     quat_xyzw_to_rot,
+    relative_steps,
     reorthonormalize,
     rot_to_quat_xyzw,
     so3_exp,
@@ -60,3 +61,15 @@ def test_chain_composes_and_stays_on_so3(rng):
     R = T[:3, :3]
     assert np.abs(R @ R.T - np.eye(3)).max() < 1e-12
     np.testing.assert_allclose(reorthonormalize(R), R, atol=1e-12)
+
+
+def test_relative_steps_recompose_the_trajectory():
+    rng = np.random.default_rng(4)
+    chain = PoseChain()
+    T = [chain.T_world_cur.copy()]
+    for _ in range(20):
+        T.append(chain.push(make_T(so3_exp(0.1 * rng.standard_normal(3)), rng.standard_normal(3))).copy())
+    S = relative_steps(np.stack(T))
+    assert S.shape == (20, 4, 4)
+    back = PoseChain()
+    np.testing.assert_allclose([back.push(s) for s in S][-1], T[-1], atol=1e-9)
