@@ -432,6 +432,8 @@ def cmd_train(args) -> int:
     if args.reinit and not args.init:
         raise AbotEdgeError("--reinit needs --init CKPT (it re-initialises part of a trained model)")
     reinit_groups = [g for g in (args.reinit or "").split(",") if g]
+    if args.stage == "P":
+        return _train_motion(args, out, resume, seed_base)
     model, info = make_model(
         get_config(args.config), None if resume else args.init, args.init_pi3, args.seed, reinit_groups
     )
@@ -443,7 +445,7 @@ def cmd_train(args) -> int:
         stage=args.stage,
         steps=args.steps,
         lr=args.lr,
-        clip_len=args.clip_len,
+        clip_len=args.clip_len or 12,
         batch=args.batch,
         warmup=args.warmup,
         seed=args.seed,
@@ -461,7 +463,7 @@ def cmd_train(args) -> int:
     data = SimClips(
         model.cfg.img_w,
         model.cfg.img_h,
-        args.clip_len,
+        tc.clip_len,
         seed_base=seed_base,
         rng_seed=args.seed + 7919 * int(os.environ.get("RANK", 0)),
     )
@@ -469,6 +471,39 @@ def cmd_train(args) -> int:
     (out / "run.json").write_text(json.dumps({"args": vars(args) | {"fn": None}, "init": info}, indent=1, default=str))
     tr = fit(model, tc, data, out, resume=resume, device=args.device)
     print(json.dumps({"out": str(out), "step": tr.step, "stage": args.stage}))
+    return 0
+
+
+def _train_motion(args, out: Path, resume: bool, seed_base: int) -> int:
+    """``train --stage P``: motion pretraining of the early-fusion encoder (see abot_export.train.motion)."""
+    from abot_export.config import get_config
+    from abot_export.train.data import SimClips
+    from abot_export.train.motion import MotionConfig, fit_motion
+    from abot_export.train.trainer import make_model
+
+    if args.init_pi3 or args.reinit or args.adjacent_only:
+        raise AbotEdgeError("--stage P takes --init CKPT at most (no --init-pi3, --reinit, --adjacent-only)")
+    model, info = make_model(get_config(args.config), None if resume else args.init, None, args.seed)
+    mc = MotionConfig(
+        steps=args.steps,
+        lr=args.lr,
+        warmup=args.warmup,
+        weight_decay=args.weight_decay,
+        clips=args.batch if args.batch > 1 else MotionConfig.clips,
+        clip_len=args.clip_len or MotionConfig.clip_len,
+        ckpt_every=args.ckpt_every,
+    )
+    import torch
+
+    torch.manual_seed(args.seed)
+    data = SimClips(model.cfg.img_w, model.cfg.img_h, mc.clip_len, seed_base=seed_base, rng_seed=args.seed)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "run.json").write_text(json.dumps({"args": vars(args) | {"fn": None}, "init": info}, indent=1, default=str))
+    try:
+        step = fit_motion(model, mc, data, out)
+    except ValueError as e:
+        raise AbotEdgeError(str(e)) from None
+    print(json.dumps({"out": str(out), "step": step, "stage": "P"}))
     return 0
 
 
@@ -701,15 +736,20 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser("train", help="train on the simulated camera (needs the export extra)")
     t.add_argument("--config", default="edge")
     t.add_argument("--data", default="sim", help="sim[:SEED_BASE]")
-    t.add_argument("--stage", default="I", choices=["I", "II", "III"])
+    t.add_argument(
+        "--stage",
+        default="I",
+        choices=["P", "I", "II", "III"],
+        help="P: motion pretraining of the early-fusion encoder (flow + pose probes); I-III: the paper's stages",
+    )
     t.add_argument("--steps", type=int, required=True, help="total steps (a resumed run continues to this)")
     t.add_argument("--out", required=True)
     t.add_argument("--init", default=None, help="our checkpoint (file or training dir) to start from")
     t.add_argument("--init-pi3", default=None, help="Pi3 checkpoint (.safetensors / .pth)")
     t.add_argument("--lr", type=float, default=3e-4)
     t.add_argument("--warmup", type=int, default=100)
-    t.add_argument("--clip-len", type=int, default=12)
-    t.add_argument("--batch", type=int, default=1)
+    t.add_argument("--clip-len", type=int, default=None, help="frames per clip (default 12; stage P: 4)")
+    t.add_argument("--batch", type=int, default=1, help="clips per step (stage P: default 8)")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--ckpt-every", type=int, default=100)
     t.add_argument("--threads", type=int, default=None)
