@@ -453,6 +453,7 @@ class ABotRecon(nn.Module):
           points      ``[B, S, H, W, 3]`` local point map in each frame's camera (OpenCV axes)
           conf        ``[B, S, H, W]``   confidence logits
           z           ``[B, S, Dz]``     frame pose descriptors
+          patches     ``[B, S, P, C]``   encoder patch tokens
           rot_init    ``[B, S-1, 3, 3]`` R~_{i-1<-i}, i = 1..S-1
           trans       ``[B, S-1, 3]``    t_{i-1<-i} (model units)
           dw          ``[B, S-1, 3]``    refiner axis-angle residual (rad); zeros without refiner
@@ -470,6 +471,7 @@ class ABotRecon(nn.Module):
             "points": points.view(B, S, cfg.img_h, cfg.img_w, 3),
             "conf": conf.view(B, S, cfg.img_h, cfg.img_w),
             "z": z,
+            "patches": patches.view(B, S, cfg.n_patches, -1),  # encoder tokens (auxiliary losses)
         }
         q, rot9, t = self.relative_pose(z[:, :-1].flatten(0, 1), z[:, 1:].flatten(0, 1))
         rot_init = svd_orthogonalize(rot9).view(B, S - 1, 3, 3)

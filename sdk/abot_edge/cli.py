@@ -454,6 +454,7 @@ def cmd_train(args) -> int:
         cpu_bf16=args.cpu_bf16,
         weight_decay=args.weight_decay,
         w_pose=args.w_pose,
+        w_flow=args.w_flow,
     )
     torch.manual_seed(args.seed + int(os.environ.get("RANK", 0)))
     if int(os.environ.get("WORLD_SIZE", 1)) > 1:
@@ -465,13 +466,25 @@ def cmd_train(args) -> int:
         model.cfg.img_h,
         tc.clip_len,
         seed_base=seed_base,
+        interval=_interval(args.interval),
         rng_seed=args.seed + 7919 * int(os.environ.get("RANK", 0)),
     )
     out.mkdir(parents=True, exist_ok=True)
     (out / "run.json").write_text(json.dumps({"args": vars(args) | {"fn": None}, "init": info}, indent=1, default=str))
-    tr = fit(model, tc, data, out, resume=resume, device=args.device)
+    probe_init = Path(args.init) / "probe.safetensors" if args.init and Path(args.init).is_dir() else None
+    tr = fit(model, tc, data, out, resume=resume, device=args.device, probe_init=probe_init)
     print(json.dumps({"out": str(out), "step": tr.step, "stage": args.stage}))
     return 0
+
+
+def _interval(spec: str) -> tuple[int, int]:
+    try:
+        a, b = (int(x) for x in spec.split(","))
+    except ValueError:
+        raise AbotEdgeError(f"--interval {spec!r}: expected A,B (frame strides, e.g. 1,3)") from None
+    if not 1 <= a <= b:
+        raise AbotEdgeError(f"--interval {spec!r}: need 1 <= A <= B")
+    return a, b
 
 
 def _train_motion(args, out: Path, resume: bool, seed_base: int) -> int:
@@ -496,7 +509,14 @@ def _train_motion(args, out: Path, resume: bool, seed_base: int) -> int:
     import torch
 
     torch.manual_seed(args.seed)
-    data = SimClips(model.cfg.img_w, model.cfg.img_h, mc.clip_len, seed_base=seed_base, rng_seed=args.seed)
+    data = SimClips(
+        model.cfg.img_w,
+        model.cfg.img_h,
+        mc.clip_len,
+        seed_base=seed_base,
+        rng_seed=args.seed,
+        interval=_interval(args.interval),
+    )
     out.mkdir(parents=True, exist_ok=True)
     (out / "run.json").write_text(json.dumps({"args": vars(args) | {"fn": None}, "init": info}, indent=1, default=str))
     try:
@@ -750,6 +770,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--warmup", type=int, default=100)
     t.add_argument("--clip-len", type=int, default=None, help="frames per clip (default 12; stage P: 4)")
     t.add_argument("--batch", type=int, default=1, help="clips per step (stage P: default 8)")
+    t.add_argument("--interval", default="1,3", help="A,B: frame strides inside a clip (a curriculum: 1,1 first)")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--ckpt-every", type=int, default=100)
     t.add_argument("--threads", type=int, default=None)
@@ -758,6 +779,12 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--cpu-bf16", action="store_true")
     t.add_argument("--weight-decay", type=float, default=0.05, help="AdamW decoupled weight decay")
     t.add_argument("--w-pose", type=float, default=1.0, help="weight of the pose loss against points and normals")
+    t.add_argument(
+        "--w-flow",
+        type=float,
+        default=0.0,
+        help="stages I-II: keep stage P's flow/pose probes on the encoder as an auxiliary loss of this weight",
+    )
     t.add_argument(
         "--reinit", default=None, help="with --init: fresh weights for these groups (comma list of pose, refiner)"
     )

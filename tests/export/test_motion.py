@@ -140,3 +140,29 @@ def test_stage_p_refuses_a_config_without_early_fusion(tmp_path):
     cfg = get_config("tiny")
     with pytest.raises(ValueError, match="early-fusion"):
         fit_motion(build_model(cfg, seed=0), MotionConfig(steps=1), SimClips(cfg.img_w, cfg.img_h, 3), tmp_path)
+
+
+def test_stage_one_keeps_the_probes_as_an_auxiliary_loss(tmp_path):
+    from abot_export.train.trainer import TrainConfig, fit
+
+    data = SimClips(CFG.img_w, CFG.img_h, 3, seed_base=9)
+    p_dir = tmp_path / "p"
+    fit_motion(build_model(CFG, seed=0), MotionConfig(steps=1, clips=1, clip_len=3, warmup=1), data, p_dir, False)
+    model, _ = make_model(CFG, str(p_dir / "last"), None, 0)
+    tc = TrainConfig(stage="I", steps=2, lr=1e-3, warmup=1, clip_len=3, w_flow=0.1, log_every=1, ckpt_every=1)
+    clips = SimClips(CFG.img_w, CFG.img_h, 3, seed_base=10)
+    probe_file = p_dir / "last" / "probe.safetensors"
+    tr = fit(model, tc, clips, tmp_path / "i", progress=False, probe_init=probe_file)
+    from safetensors.torch import load_file
+
+    start = load_file(str(probe_file))
+    now = tr.probe.state_dict()
+    assert any(not torch.equal(now[k], start[k]) for k in start)  # the probes train with the model
+    logs = [json.loads(line) for line in (tmp_path / "i" / "metrics.jsonl").read_text().splitlines()]
+    assert all(np.isfinite(r["probe_flow_epe_px"]) and r["probe_flow_zero_px"] > 0 for r in logs)
+    saved = load_file(str(tmp_path / "i" / "last" / "probe.safetensors"))
+    assert all(torch.equal(saved[k], now[k]) for k in now)
+    # resumed, the probes come back from the run's own checkpoint
+    tc3 = TrainConfig(**{**tc.__dict__, "steps": 3})
+    tr3 = fit(make_model(CFG, None, None, 0)[0], tc3, clips, tmp_path / "i", progress=False)
+    assert tr3.step == 3 and tr3.probe is not None

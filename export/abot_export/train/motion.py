@@ -152,23 +152,31 @@ def pose_targets(depth, T_world_cam) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def motion_losses(model: ABotRecon, probe: MotionProbe, batch: dict, mc: MotionConfig) -> dict[str, torch.Tensor]:
+    """Stage P: encode frames 1..S-1 of each clip (with their predecessors) and read the motion out."""
     images = batch["images"]  # [B, S, 3, H, W]
     cur, prev = images[:, 1:].flatten(0, 1), images[:, :-1].flatten(0, 1)
     tokens = model.encode(cur, images_prev=prev)  # [N, P, C]
+    return probe_losses(probe, tokens, batch, model.cfg.patch, mc.w_flow, mc.w_rot, mc.w_trans)
+
+
+def probe_losses(
+    probe: MotionProbe, tokens: torch.Tensor, batch: dict, patch: int, w_flow=1.0, w_rot=1.0, w_trans=1.0
+) -> dict[str, torch.Tensor]:
+    """tokens ``[B*(S-1), P, C]``: the encoder tokens of frames 1..S-1 of each
+    clip (each fused with its predecessor) -> the probes' losses and metrics."""
     flow, w, t = probe(tokens)
-    f_gt, f_w = flow_targets(batch["depth"], batch["K"], batch["T_world_cam"], model.cfg.patch)
+    f_gt, f_w = flow_targets(batch["depth"], batch["K"], batch["T_world_cam"], patch)
     w_gt, t_gt = pose_targets(batch["depth"], batch["T_world_cam"])
     l_flow = ((flow - f_gt).abs().sum(-1) * f_w).sum() / f_w.sum().clamp_min(1)
     l_rot = (w - w_gt).abs().sum(-1).mean() / ROT_UNIT
     l_trans = (t - t_gt).abs().sum(-1).mean() / TRANS_UNIT
     with torch.no_grad():
-        patch = model.cfg.patch
         epe = ((flow - f_gt).norm(dim=-1) * f_w).sum() / f_w.sum().clamp_min(1) * patch
         epe0 = (f_gt.norm(dim=-1) * f_w).sum() / f_w.sum().clamp_min(1) * patch
         rot_err = torch.rad2deg((w - w_gt).norm(dim=-1)).mean()
         rot_mean = torch.rad2deg((w_gt - w_gt.mean(0)).norm(dim=-1)).mean()
     return {
-        "loss": mc.w_flow * l_flow + mc.w_rot * l_rot + mc.w_trans * l_trans,
+        "loss": w_flow * l_flow + w_rot * l_rot + w_trans * l_trans,
         "flow": l_flow.detach(),
         "rot": l_rot.detach(),
         "trans": l_trans.detach(),

@@ -44,6 +44,7 @@ class TrainConfig:
     w_normal: float = 0.1
     w_conf: float = 1.0
     adjacent_only: bool = False  # the ablation without composition
+    w_flow: float = 0.0  # > 0: keep stage P's motion probes on the encoder tokens as an auxiliary loss
     ema: float = 0.999
     grad_clip: float = 1.0
     seed: int = 0
@@ -82,7 +83,7 @@ def trainable(model: ABotRecon, stage: str) -> dict[str, list[nn.Parameter]]:
     return {k: v for k, v in groups.items() if v}
 
 
-def compute_losses(model: ABotRecon, batch: dict, tc: TrainConfig) -> dict[str, torch.Tensor]:
+def compute_losses(model: ABotRecon, batch: dict, tc: TrainConfig, probe=None) -> dict[str, torch.Tensor]:
     cfg = model.cfg
     out = model.forward_sequence(batch["images"], refine=tc.stage != "I")
     pts_gt = L.points_from_depth(batch["depth"], batch["K"])
@@ -99,6 +100,12 @@ def compute_losses(model: ABotRecon, batch: dict, tc: TrainConfig) -> dict[str, 
     z = out["z"].detach().float()
     res["z_rel_std"] = (z.std(dim=1).mean() / z.abs().mean().clamp_min(1e-12)).detach()
     total = tc.w_pose * res["pose"].float() + tc.w_pts * res["pts"] + tc.w_normal * res["normal"]
+    if probe is not None:  # frame 0 of a clip is fused with itself: no motion to read
+        from .motion import probe_losses
+
+        aux = probe_losses(probe, out["patches"][:, 1:].flatten(0, 1), batch, cfg.patch)
+        res.update({f"probe_{k}": v.detach() for k, v in aux.items() if k != "loss"})
+        total = total + tc.w_flow * aux["loss"]
     if tc.stage == "II":
         total = total + tc.w_smooth * res["smooth"]
     if tc.stage == "III":
@@ -109,13 +116,26 @@ def compute_losses(model: ABotRecon, batch: dict, tc: TrainConfig) -> dict[str, 
 
 
 class Trainer:
-    def __init__(self, model: ABotRecon, tc: TrainConfig, out_dir: str | Path, device: str = "cpu"):
+    def __init__(self, model: ABotRecon, tc: TrainConfig, out_dir: str | Path, device: str = "cpu", probe_init=None):
+        """``probe_init``: stage P's ``probe.safetensors`` to start the
+        auxiliary motion probes from (``tc.w_flow > 0``; fresh otherwise)."""
         self.tc, self.device = tc, torch.device(device)
         self.out = Path(out_dir)
         self.rank = int(os.environ.get("RANK", 0))
         self.world = int(os.environ.get("WORLD_SIZE", 1))
         self.model = model.to(self.device).train()
         groups = trainable(self.model, tc.stage)
+        self.probe = None
+        if tc.w_flow > 0:
+            from .motion import MotionProbe
+
+            cfg = model.cfg
+            self.probe = MotionProbe(cfg.enc_dim, cfg.grid_h, cfg.grid_w).to(self.device)
+            if probe_init is not None and Path(probe_init).is_file():
+                from safetensors.torch import load_file
+
+                self.probe.load_state_dict(load_file(str(probe_init)))
+            groups.setdefault("main", []).extend(self.probe.parameters())
         self.group_names = list(groups)
         peaks = {"main": tc.lr, "refiner": tc.lr_refiner}
         self.peaks = [peaks[g] for g in self.group_names]
@@ -146,7 +166,7 @@ class Trainer:
         for b in batches:
             b = {k: v.to(self.device) for k, v in b.items()}
             with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=use_bf16):
-                res = compute_losses(_DDPModelView(self.ddp) if self.ddp else net, b, tc)
+                res = compute_losses(_DDPModelView(self.ddp) if self.ddp else net, b, tc, self.probe)
             (res["loss"] / len(batches)).backward()
             for k, v in res.items():
                 logs[k] = logs.get(k, 0.0) + float(v.detach()) / len(batches)
@@ -209,6 +229,11 @@ class Trainer:
             "groups": self.group_names,
         }
         (tmp / "state.json").write_text(json.dumps(state, indent=1))
+        if self.probe is not None:
+            save_file(
+                {k: v.detach().cpu().contiguous() for k, v in self.probe.state_dict().items()},
+                str(tmp / "probe.safetensors"),
+            )
         if d.exists():
             old = self.out / f".{tag}.old"
             if old.exists():
@@ -236,6 +261,8 @@ class Trainer:
                 if k.startswith(f"{pid}."):
                     st[k.split(".", 1)[1]] = t[k]
             sd["state"][int(pid)] = st
+        if self.probe is not None and (d / "probe.safetensors").is_file():
+            self.probe.load_state_dict(load_file(str(d / "probe.safetensors")))
         self.opt.load_state_dict(sd)
         torch.set_rng_state(t["torch_rng"])
         self.step = state["step"]
@@ -296,12 +323,13 @@ def fit(
     resume: bool = True,
     progress: bool = True,
     device: str = "cpu",
+    probe_init=None,
 ) -> Trainer:
     """Train for ``tc.steps`` steps (resuming from ``out_dir/last`` when there);
     ``data.next_clip()`` supplies clips. Metrics go to ``out_dir/metrics.jsonl``."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    tr = Trainer(model, tc, out, device=device)
+    tr = Trainer(model, tc, out, device=device, probe_init=probe_init)
     if resume and (out / "last" / "state.json").is_file():
         ds = tr.load(out / "last")
         if hasattr(data, "load_state") and ds:
