@@ -472,7 +472,7 @@ def cmd_train(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     (out / "run.json").write_text(json.dumps({"args": vars(args) | {"fn": None}, "init": info}, indent=1, default=str))
     probe_init = Path(args.init) / "probe.safetensors" if args.init and Path(args.init).is_dir() else None
-    tr = fit(model, tc, data, out, resume=resume, device=args.device, probe_init=probe_init)
+    tr = fit(model, tc, data, out, resume=resume, device=args.device, probe_init=probe_init, stop_at=args.stop_at)
     print(json.dumps({"out": str(out), "step": tr.step, "stage": args.stage}))
     return 0
 
@@ -520,7 +520,7 @@ def _train_motion(args, out: Path, resume: bool, seed_base: int) -> int:
     out.mkdir(parents=True, exist_ok=True)
     (out / "run.json").write_text(json.dumps({"args": vars(args) | {"fn": None}, "init": info}, indent=1, default=str))
     try:
-        step = fit_motion(model, mc, data, out)
+        step = fit_motion(model, mc, data, out, stop_at=args.stop_at)
     except ValueError as e:
         raise AbotEdgeError(str(e)) from None
     print(json.dumps({"out": str(out), "step": step, "stage": "P"}))
@@ -763,6 +763,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="P: motion pretraining of the early-fusion encoder (flow + pose probes); I-III: the paper's stages",
     )
     t.add_argument("--steps", type=int, required=True, help="total steps (a resumed run continues to this)")
+    t.add_argument(
+        "--stop-at",
+        type=int,
+        default=None,
+        help="checkpoint and stop at this step, on the --steps schedule (resume later)",
+    )
     t.add_argument("--out", required=True)
     t.add_argument("--init", default=None, help="our checkpoint (file or training dir) to start from")
     t.add_argument("--init-pi3", default=None, help="Pi3 checkpoint (.safetensors / .pth)")

@@ -113,16 +113,15 @@ def test_stage_p_trains_only_the_encoder_resumes_and_hands_over(tmp_path):
     model = build_model(CFG, seed=0)
     before = {k: v.clone() for k, v in model.state_dict().items()}
     data = SimClips(CFG.img_w, CFG.img_h, 3, seed_base=7)
-    mc = MotionConfig(steps=2, clips=2, clip_len=3, warmup=1, ckpt_every=1, log_every=1)
-    assert fit_motion(model, mc, data, tmp_path, progress=False) == 2
+    mc = MotionConfig(steps=3, clips=2, clip_len=3, warmup=1, ckpt_every=5, log_every=1)
+    assert fit_motion(model, mc, data, tmp_path, progress=False, stop_at=2) == 2  # checkpointed at the stop
     after = model.state_dict()
     changed = {k for k in after if not torch.equal(after[k], before[k])}
     assert changed and all(k.startswith("encoder.") for k in changed), sorted(changed)[:5]
     # resume continues the count and the same data stream
     model2 = build_model(CFG, seed=1)
     data2 = SimClips(CFG.img_w, CFG.img_h, 3, seed_base=7)
-    mc3 = MotionConfig(steps=3, clips=2, clip_len=3, warmup=1, ckpt_every=1, log_every=1)
-    assert fit_motion(model2, mc3, data2, tmp_path, progress=False) == 3
+    assert fit_motion(model2, mc, data2, tmp_path, progress=False) == 3
     logs = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in logs] == [1, 2, 3]
     assert all(np.isfinite(r["loss"]) for r in logs)

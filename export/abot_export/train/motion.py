@@ -200,10 +200,13 @@ def _cat_clips(clips: list[dict]) -> dict[str, torch.Tensor]:
     return {k: torch.cat([c[k] for c in clips], dim=0) for k in clips[0]}
 
 
-def fit_motion(model: ABotRecon, mc: MotionConfig, data, out_dir: str | Path, progress: bool = True) -> int:
-    """Train the encoder (and the probes) for ``mc.steps`` steps, resuming from
-    ``out_dir/last``. Writes ``last/{model,ema,probe,optim}.safetensors`` +
-    ``state.json`` (the same layout stage I reads with ``--init``) and
+def fit_motion(
+    model: ABotRecon, mc: MotionConfig, data, out_dir: str | Path, progress: bool = True, stop_at: int | None = None
+) -> int:
+    """Train the encoder (and the probes) for ``mc.steps`` steps (or until
+    ``stop_at``, on the same schedule), resuming from ``out_dir/last``.
+    Writes ``last/{model,ema,probe,optim}.safetensors`` + ``state.json``
+    (the same layout stage I reads with ``--init``) and
     ``metrics.jsonl``. Returns the step reached."""
     from safetensors.torch import load_file, save_file
 
@@ -289,7 +292,8 @@ def fit_motion(model: ABotRecon, mc: MotionConfig, data, out_dir: str | Path, pr
             bar = None
     t0 = time.perf_counter()
     with open(out / "metrics.jsonl", "a") as mlog:
-        while step < mc.steps:
+        end = mc.steps if stop_at is None else min(mc.steps, stop_at)
+        while step < end:
             for g in opt.param_groups:
                 g["lr"] = _lr(step, mc)
             batch = _cat_clips([data.next_clip() for _ in range(mc.clips)])
@@ -311,7 +315,7 @@ def fit_motion(model: ABotRecon, mc: MotionConfig, data, out_dir: str | Path, pr
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(epe=f"{float(res['flow_epe_px']):.2f}", rot=f"{float(res['rot_err_deg']):.2f}")
-            if step % mc.ckpt_every == 0 or step == mc.steps:
+            if step % mc.ckpt_every == 0 or step == end:
                 save()
     if bar is not None:
         bar.close()

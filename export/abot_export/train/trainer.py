@@ -324,8 +324,10 @@ def fit(
     progress: bool = True,
     device: str = "cpu",
     probe_init=None,
+    stop_at: int | None = None,
 ) -> Trainer:
-    """Train for ``tc.steps`` steps (resuming from ``out_dir/last`` when there);
+    """Train for ``tc.steps`` steps, or until ``stop_at`` on the same schedule
+    (resuming from ``out_dir/last`` when there);
     ``data.next_clip()`` supplies clips. Metrics go to ``out_dir/metrics.jsonl``."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -345,7 +347,8 @@ def fit(
             bar = None
     t0 = time.perf_counter()
     with open(out / "metrics.jsonl", "a") as mlog:
-        while tr.step < tc.steps:
+        end = tc.steps if stop_at is None else min(tc.steps, stop_at)
+        while tr.step < end:
             logs = tr.train_step([data.next_clip() for _ in range(tc.batch)])
             logs["elapsed_s"] = round(time.perf_counter() - t0, 1)
             if tr.rank == 0 and (tr.step % tc.log_every == 0 or tr.step == tc.steps):
@@ -354,7 +357,7 @@ def fit(
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(loss=f"{logs['loss']:.3f}", rot=f"{logs['pose_rot_deg']:.2f}", refresh=False)
-            if tr.step % tc.ckpt_every == 0 or tr.step == tc.steps:
+            if tr.step % tc.ckpt_every == 0 or tr.step == end:
                 tr.save(data.state() if hasattr(data, "state") else None)
     if bar is not None:
         bar.close()
