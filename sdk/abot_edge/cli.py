@@ -455,6 +455,7 @@ def cmd_train(args) -> int:
         weight_decay=args.weight_decay,
         w_pose=args.w_pose,
         w_flow=args.w_flow,
+        ema=args.ema,
     )
     torch.manual_seed(args.seed + int(os.environ.get("RANK", 0)))
     if int(os.environ.get("WORLD_SIZE", 1)) > 1:
@@ -785,6 +786,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--cpu-bf16", action="store_true")
     t.add_argument("--weight-decay", type=float, default=0.05, help="AdamW decoupled weight decay")
     t.add_argument("--w-pose", type=float, default=1.0, help="weight of the pose loss against points and normals")
+    t.add_argument(
+        "--ema", type=float, default=0.999, help="EMA decay of the exported weights (short fine-tunes: 0.99)"
+    )
     t.add_argument(
         "--w-flow",
         type=float,
