@@ -268,8 +268,11 @@ class ABotRecon(nn.Module):
             self.camera_head.fc_rot.bias.copy_(torch.eye(3).flatten())
             self.camera_head.fc_rot.weight.mul_(0.1)
             self.camera_head.fc_t.weight.mul_(0.1)
-            if self.refiner is not None:  # and the refiner at a zero residual
-                self.refiner.phi_o[-1].weight.mul_(0.1)
+            if self.refiner is not None:  # and the refiner at exactly a zero residual: a package
+                # exported before stage II (the refiner untrained) must not rotate the pose at random
+                # (measured with the He-init MLPs and a 0.1x last layer: 17 deg RPE_r on held-out)
+                nn.init.zeros_(self.refiner.phi_o[-1].weight)
+                nn.init.zeros_(self.refiner.phi_o[-1].bias)
 
     def _plain_mlps(self) -> list[nn.Module]:
         mlps = [self.pose_head.proj, self.camera_head.more_mlps]

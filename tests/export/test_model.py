@@ -110,6 +110,7 @@ def test_documented_output_shapes(tiny):
         "points": (B, S, H, W, 3),
         "conf": (B, S, H, W),
         "z": (B, S, cfg.camera_dim),
+        "patches": (B, S, cfg.n_patches, cfg.enc_dim),
         "rot_init": (B, S - 1, 3, 3),
         "trans": (B, S - 1, 3),
         "dw": (B, S - 1, 3),
@@ -244,3 +245,15 @@ def test_preset_parameter_counts_are_what_the_presets_say():
             m = ABotRecon(cfg)
         total = sum(p.numel() for p in m.parameters())
         assert (total, total - sum(p.numel() for p in m.refiner.parameters())) == PARAM_COUNTS[name], name
+
+
+def test_untrained_refiner_is_the_identity():
+    """Training init: dw = 0 exactly, so a stage-I package's refiner leaves the pose alone."""
+    cfg = get_config("tiny")
+    model = build_model(cfg, seed=3)
+    imgs = _clip(cfg, 5)
+    with torch.no_grad():
+        a = model.forward_sequence(imgs, refine=True)
+        b = model.forward_sequence(imgs, refine=False)
+    assert torch.equal(a["dw"], torch.zeros_like(a["dw"]))
+    assert torch.equal(a["T_prev_cur"], b["T_prev_cur"])
