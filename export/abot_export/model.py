@@ -558,6 +558,15 @@ class ABotRecon(nn.Module):
         return out, new_state
 
 
+def without_refiner(model: ABotRecon) -> ABotRecon:
+    """The same weights in a model whose config has no refiner (poses = the initial estimate)."""
+    cfg = model.cfg.with_(use_refiner=False)
+    state = {k: v for k, v in model.state_dict().items() if not k.startswith("refiner.")}
+    out = build_model(cfg)
+    out.load_state_dict(state, strict=True)
+    return out.train(model.training)
+
+
 INITS = ("train", "unit")
 
 

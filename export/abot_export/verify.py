@@ -20,6 +20,10 @@ def reference_for(package, checkpoint: str | None = None):
         want = src.get("sha256")
         if want and file_sha256(checkpoint) != want:
             raise ValueError(f"{checkpoint=} sha256 differs from the package's source checkpoint {want}")
+        if model.refiner is not None and not cfg.use_refiner:  # exported without its (untrained) refiner
+            from .model import without_refiner
+
+            model = without_refiner(model)
         return model
     if src.get("kind") != "random-init":
         raise ValueError(f"package was exported from {src.get('kind')!r}; pass --checkpoint PATH")
@@ -55,7 +59,8 @@ def verify_package(
                 T_sdk.append(r.T_prev_cur)
                 err["rot"] = max(err["rot"], float(np.abs(r.T_prev_cur[:3, :3] - T[:3, :3]).max()))
                 err["trans"] = max(err["trans"], float(np.abs(r.T_prev_cur[:3, 3] - T[:3, 3]).max()))
-                err["dw"] = max(err["dw"], float(np.abs(r.dw - o["dw"][0].numpy()).max()))
+                dw_sdk = np.zeros(3) if r.dw is None else r.dw  # a package without a refiner: dw = 0
+                err["dw"] = max(err["dw"], float(np.abs(dw_sdk - o["dw"][0].numpy()).max()))
     err["pose"] = max(err["rot"], err["trans"])
     traj_ref = compose_chain(torch.from_numpy(np.stack(T_ref))[None])[0].numpy()
     traj_sdk = compose_chain(torch.from_numpy(np.stack(T_sdk))[None])[0].numpy()

@@ -278,16 +278,24 @@ def cmd_export(args) -> int:
     _need_export()
     from abot_export.checkpoint import file_sha256, load_checkpoint
     from abot_export.config import get_config
-    from abot_export.model import build_model
+    from abot_export.model import build_model, without_refiner
     from abot_export.onnx_export import export_package
 
     if bool(args.checkpoint) == bool(args.random_init):
         raise AbotEdgeError("pass exactly one of --checkpoint PATH or --random-init [--seed N]")
     if args.checkpoint:
-        model, _ = load_checkpoint(args.checkpoint)
+        model, extra = load_checkpoint(args.checkpoint)
         if args.config and args.config != model.cfg.name:
             log.warning("--config %s ignored: the checkpoint says %s", args.config, model.cfg.name)
         source = {"kind": "checkpoint", "file": Path(args.checkpoint).name, "sha256": file_sha256(args.checkpoint)}
+        untrained = extra.get("stage") in ("P", "I")  # the refiner trains in stage II
+        if model.refiner is not None and (args.refiner == "drop" or (args.refiner == "auto" and untrained)):
+            log.warning(
+                "the package leaves out the refiner (%s): poses are the initial estimate; --refiner keep to ship it",
+                f"untrained: checkpoint of stage {extra['stage']}" if untrained else "--refiner drop",
+            )
+            model = without_refiner(model)
+            source["refiner"] = "left out"
         cfg = model.cfg
     else:
         cfg = get_config(args.config or "tiny")
@@ -736,6 +744,12 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--config", default=None, help="preset: tiny | small | base | large")
     e.add_argument("--checkpoint", default=None)
     e.add_argument("--random-init", action="store_true")
+    e.add_argument(
+        "--refiner",
+        default="auto",
+        choices=["auto", "keep", "drop"],
+        help="auto: leave the refiner graph out when the checkpoint never trained it (stage P/I)",
+    )
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--precision", default="fp32", choices=["fp32", "fp16"])
     e.add_argument("--height", type=int, default=None)

@@ -208,7 +208,25 @@ def test_training_checkpoint_exports_and_verifies(tmp_path, clips):
     assert main(["export", "--checkpoint", str(d / "ema.safetensors"), "--out", str(pkg)]) == 0
     m = json.loads((pkg / "manifest.json").read_text())
     assert m["source"]["kind"] == "checkpoint" and len(m["source"]["sha256"]) == 64
+    assert "refiner" in m["graphs"]  # stage II trained it
     assert main(["verify", str(pkg), "--frames", "10", "--checkpoint", str(d / "ema.safetensors")]) == 0
+
+
+def test_stage_one_checkpoint_exports_without_its_untrained_refiner(tmp_path, clips):
+    from abot_edge.cli import main
+
+    tr = Trainer(build_model(CFG, seed=0), TrainConfig(stage="I", steps=5, lr=1e-3, warmup=1), tmp_path / "t")
+    tr.train_step([clips[0]])
+    ckpt = str(tr.save() / "ema.safetensors")
+    pkg = tmp_path / "pkg"
+    assert main(["export", "--checkpoint", ckpt, "--out", str(pkg)]) == 0
+    m = json.loads((pkg / "manifest.json").read_text())
+    assert "refiner" not in m["graphs"] and m["source"]["refiner"] == "left out"
+    assert m["config"]["use_refiner"] is False
+    assert main(["verify", str(pkg), "--frames", "10", "--checkpoint", ckpt]) == 0
+    kept = tmp_path / "kept"
+    assert main(["export", "--checkpoint", ckpt, "--refiner", "keep", "--out", str(kept)]) == 0
+    assert "refiner" in json.loads((kept / "manifest.json").read_text())["graphs"]
 
 
 def test_collate_shapes(clips):
