@@ -1,22 +1,25 @@
 #!/usr/bin/env bash
 # The default model's recipe (models/MODEL_CARD.md), as run on this project's
 # 2-core CPU machine. Every stage is resumable: run the script again and each
-# stage continues from its own runs/*/last checkpoint (or is skipped when done).
-#   P   motion pretraining of the early-fusion encoder (simulator flow + pose probes)
-#   I   the paper's stage I from P's encoder, P's probes kept as an auxiliary loss
-#   II  the refiner (+ the rest at a lower rate)
-# THREADS (default 1) per run; the stop steps match the shipped model.
+# stage continues from its own runs/*/last checkpoint (a finished one returns at once).
+#   P    motion pretraining of the early-fusion encoder (simulator flow + pose probes), 15 fps
+#   P45  the same at 45 fps: a third of the motion per frame (the horizontal motion is learned here)
+#   I    the paper's stage I from P45's raw encoder, adjacent-pair pose loss, 30 fps with strides 1-2,
+#        P's probes kept as an auxiliary loss
+#   II   the refiner (fresh, zero residual) + the rest at a lower rate, full composition loss
+# THREADS (default 2) per run; the stop steps are those of the shipped model.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 source scripts/env.sh
-T="${THREADS:-1}"
-P_STOP="${P_STOP:-400}"
-I_STOP="${I_STOP:-4000}"
-II_STEPS="${II_STEPS:-400}"
+T="${THREADS:-2}"
+I_STOP="${I_STOP:-2550}"
 train() { OMP_NUM_THREADS="$T" .venv/bin/abot-edge train --config edge --threads "$T" --ckpt-every 50 "$@"; }
 
-train --stage P --steps 2400 --stop-at "$P_STOP" --lr 5e-4 --warmup 100 --data sim:500000 --out runs/edge_motion
-train --stage I --steps 4000 --stop-at "$I_STOP" --lr 3e-4 --warmup 100 --clip-len 10 --interval 1,2 --w-flow 0.05 \
-  --data sim:700000 --init runs/edge_motion/last --out runs/edge_pI_a
-train --stage II --steps "$II_STEPS" --lr 4e-5 --warmup 30 --clip-len 10 --interval 1,2 --w-flow 0.05 \
-  --data sim:800000 --init runs/edge_pI_a/last --out runs/edge_pII
+train --stage P --steps 2400 --stop-at 400 --lr 5e-4 --warmup 100 --data sim:500000 --out runs/edge_motion
+train --stage P --steps 1500 --stop-at 350 --lr 5e-4 --warmup 50 --data sim:900000 --sim-fps 45 --interval 1,1 \
+  --init runs/edge_motion/last --out runs/edge_motion_fps45
+train --stage I --steps 3600 --stop-at "$I_STOP" --lr 3e-4 --warmup 100 --clip-len 10 --sim-fps 30 --interval 1,2 \
+  --w-flow 0.05 --adjacent-only --data sim:950000 --init runs/edge_motion_fps45/last/model.safetensors \
+  --out runs/edge_p45_adj
+train --stage II --steps 600 --lr 4e-5 --warmup 30 --clip-len 10 --sim-fps 30 --interval 1,2 --w-flow 0.05 \
+  --ema 0.99 --data sim:980000 --init runs/edge_p45_adj/last --reinit refiner --out runs/edge_p45_II

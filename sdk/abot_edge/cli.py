@@ -476,14 +476,23 @@ def cmd_train(args) -> int:
         tc.clip_len,
         seed_base=seed_base,
         interval=_interval(args.interval),
+        fps=args.sim_fps,
         rng_seed=args.seed + 7919 * int(os.environ.get("RANK", 0)),
     )
     out.mkdir(parents=True, exist_ok=True)
     (out / "run.json").write_text(json.dumps({"args": vars(args) | {"fn": None}, "init": info}, indent=1, default=str))
-    probe_init = Path(args.init) / "probe.safetensors" if args.init and Path(args.init).is_dir() else None
+    probe_init = _probe_beside(args.init)
     tr = fit(model, tc, data, out, resume=resume, device=args.device, probe_init=probe_init, stop_at=args.stop_at)
     print(json.dumps({"out": str(out), "step": tr.step, "stage": args.stage}))
     return 0
+
+
+def _probe_beside(init: str | None) -> Path | None:
+    """Stage P's probes of an --init checkpoint: DIR/probe.safetensors, or beside the given file."""
+    if not init:
+        return None
+    p = Path(init)
+    return p / "probe.safetensors" if p.is_dir() else p.with_name("probe.safetensors")
 
 
 def _interval(spec: str) -> tuple[int, int]:
@@ -525,11 +534,13 @@ def _train_motion(args, out: Path, resume: bool, seed_base: int) -> int:
         seed_base=seed_base,
         rng_seed=args.seed,
         interval=_interval(args.interval),
+        fps=args.sim_fps,
     )
     out.mkdir(parents=True, exist_ok=True)
     (out / "run.json").write_text(json.dumps({"args": vars(args) | {"fn": None}, "init": info}, indent=1, default=str))
     try:
-        step = fit_motion(model, mc, data, out, stop_at=args.stop_at)
+        probe_init = _probe_beside(args.init)
+        step = fit_motion(model, mc, data, out, stop_at=args.stop_at, probe_init=probe_init)
     except ValueError as e:
         raise AbotEdgeError(str(e)) from None
     print(json.dumps({"out": str(out), "step": step, "stage": "P"}))
@@ -791,6 +802,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--warmup", type=int, default=100)
     t.add_argument("--clip-len", type=int, default=None, help="frames per clip (default 12; stage P: 4)")
     t.add_argument("--batch", type=int, default=1, help="clips per step (stage P: default 8)")
+    t.add_argument(
+        "--sim-fps", type=float, default=15.0, help="simulated camera frame rate (higher: smaller motions per frame)"
+    )
     t.add_argument("--interval", default="1,3", help="A,B: frame strides inside a clip (a curriculum: 1,1 first)")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--ckpt-every", type=int, default=100)

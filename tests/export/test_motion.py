@@ -165,3 +165,16 @@ def test_stage_one_keeps_the_probes_as_an_auxiliary_loss(tmp_path):
     tc3 = TrainConfig(**{**tc.__dict__, "steps": 3})
     tr3 = fit(make_model(CFG, None, None, 0)[0], tc3, clips, tmp_path / "i", progress=False)
     assert tr3.step == 3 and tr3.probe is not None
+
+
+def test_a_faster_simulated_camera_moves_less_per_frame():
+    """--sim-fps: the small-motion curriculum; the same trajectory sampled 3x as often moves ~1/3 per frame."""
+    steps = {}
+    for fps in (15.0, 45.0):
+        clips = SimClips(CFG.img_w, CFG.img_h, 3, seed_base=21, interval=(1, 1), fps=fps, rng_seed=0)
+        b = clips.next_clip()
+        _, t = pose_targets(b["depth"], b["T_world_cam"])
+        steps[fps] = float(
+            torch.linalg.norm(b["T_world_cam"][0, 1:, :3, 3] - b["T_world_cam"][0, :-1, :3, 3], dim=-1).mean()
+        )
+    assert 0.2 < steps[45.0] / steps[15.0] < 0.5, steps

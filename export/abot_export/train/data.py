@@ -124,6 +124,7 @@ class SimClips:
         mix=TRAIN_MIX,
         rng_seed: int = 0,
         reuse: int = 20,
+        fps: float = 15.0,
     ):
         self.W, self.H, self.clip_len = width, height, clip_len
         self.seed_base, self.seqs_live, self.frames_per_seq, self.interval = (
@@ -133,6 +134,8 @@ class SimClips:
             interval,
         )
         self.mix, self.reuse = mix, reuse
+        # frame rate of the simulated camera: a higher rate gives smaller motions per frame (a curriculum)
+        self.fps = fps
         self.rng = np.random.default_rng(rng_seed)
         self.k = 0
         self.live: list[list] = []
@@ -140,7 +143,7 @@ class SimClips:
     def _new_seq(self, k: int | None = None) -> list:
         k = self.k if k is None else k
         scene, traj = self.mix[k % len(self.mix)]
-        seq = SimSequence(scene, traj, self.frames_per_seq, self.W, self.H, self.seed_base + k)
+        seq = SimSequence(scene, traj, self.frames_per_seq, self.W, self.H, self.seed_base + k, fps=self.fps)
         if k == self.k:
             self.k += 1
         return [seq, 0, k]

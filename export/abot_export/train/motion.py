@@ -201,7 +201,13 @@ def _cat_clips(clips: list[dict]) -> dict[str, torch.Tensor]:
 
 
 def fit_motion(
-    model: ABotRecon, mc: MotionConfig, data, out_dir: str | Path, progress: bool = True, stop_at: int | None = None
+    model: ABotRecon,
+    mc: MotionConfig,
+    data,
+    out_dir: str | Path,
+    progress: bool = True,
+    stop_at: int | None = None,
+    probe_init: str | Path | None = None,
 ) -> int:
     """Train the encoder (and the probes) for ``mc.steps`` steps (or until
     ``stop_at``, on the same schedule), resuming from ``out_dir/last``.
@@ -219,6 +225,8 @@ def fit_motion(
     out.mkdir(parents=True, exist_ok=True)
     cfg = model.cfg
     probe = MotionProbe(cfg.enc_dim, cfg.grid_h, cfg.grid_w)
+    if probe_init is not None and Path(probe_init).is_file():  # continuing an earlier stage P (--init DIR)
+        probe.load_state_dict(load_file(str(probe_init)))
     model.train()
     for n, p in model.named_parameters():
         p.requires_grad_(n.startswith("encoder."))
