@@ -12,7 +12,7 @@ set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 source scripts/env.sh
 T="${THREADS:-2}"
-I_STOP="${I_STOP:-2550}"
+I_STOP="${I_STOP:-2150}"
 train() { OMP_NUM_THREADS="$T" .venv/bin/abot-edge train --config edge --threads "$T" --ckpt-every 50 "$@"; }
 
 train --stage P --steps 2400 --stop-at 400 --lr 5e-4 --warmup 100 --data sim:500000 --out runs/edge_motion
@@ -22,4 +22,4 @@ train --stage I --steps 3600 --stop-at "$I_STOP" --lr 3e-4 --warmup 100 --clip-l
   --w-flow 0.05 --adjacent-only --data sim:950000 --init runs/edge_motion_fps45/last/model.safetensors \
   --out runs/edge_p45_adj
 train --stage II --steps 600 --lr 4e-5 --warmup 30 --clip-len 10 --sim-fps 30 --interval 1,2 --w-flow 0.05 \
-  --ema 0.99 --data sim:980000 --init runs/edge_p45_adj/last --reinit refiner --out runs/edge_p45_II
+  --ema 0.99 --data sim:980000 --init runs/edge_p45_adj/last/model.safetensors --reinit refiner --out runs/edge_p45_II

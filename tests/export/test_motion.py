@@ -173,7 +173,6 @@ def test_a_faster_simulated_camera_moves_less_per_frame():
     for fps in (15.0, 45.0):
         clips = SimClips(CFG.img_w, CFG.img_h, 3, seed_base=21, interval=(1, 1), fps=fps, rng_seed=0)
         b = clips.next_clip()
-        _, t = pose_targets(b["depth"], b["T_world_cam"])
         steps[fps] = float(
             torch.linalg.norm(b["T_world_cam"][0, 1:, :3, 3] - b["T_world_cam"][0, :-1, :3, 3], dim=-1).mean()
         )
