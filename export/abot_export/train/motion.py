@@ -35,6 +35,7 @@ from ..checkpoint import load_checkpoint, save_checkpoint
 from ..geometry import so3_log
 from ..model import ABotRecon
 from .losses import gt_pairs
+from .trainer import lr_at
 
 log = logging.getLogger(__name__)
 
@@ -187,15 +188,6 @@ def probe_losses(
     }
 
 
-def _lr(step: int, mc: MotionConfig) -> float:
-    import math
-
-    if step < mc.warmup:
-        return mc.lr * (step + 1) / mc.warmup
-    p = min(1.0, (step - mc.warmup) / max(1, mc.steps - mc.warmup))
-    return mc.lr_min + 0.5 * (mc.lr - mc.lr_min) * (1 + math.cos(math.pi * p))
-
-
 def _cat_clips(clips: list[dict]) -> dict[str, torch.Tensor]:
     return {k: torch.cat([c[k] for c in clips], dim=0) for k in clips[0]}
 
@@ -303,7 +295,7 @@ def fit_motion(
         end = mc.steps if stop_at is None else min(mc.steps, stop_at)
         while step < end:
             for g in opt.param_groups:
-                g["lr"] = _lr(step, mc)
+                g["lr"] = lr_at(step, mc, mc.lr)  # the trainer's warm-up + cosine
             batch = _cat_clips([data.next_clip() for _ in range(mc.clips)])
             res = motion_losses(model, probe, batch, mc)
             opt.zero_grad(set_to_none=True)
