@@ -35,7 +35,7 @@ from ..checkpoint import load_checkpoint, save_checkpoint
 from ..geometry import so3_log
 from ..model import ABotRecon
 from .losses import gt_pairs
-from .trainer import lr_at
+from .trainer import fresh_dir, load_optim_files, lr_at, optim_files, swap_in
 
 log = logging.getLogger(__name__)
 
@@ -234,20 +234,14 @@ def fit_motion(
         probe.load_state_dict(load_file(str(last / "probe.safetensors")))
         e, _ = load_checkpoint(last / "ema.safetensors")
         ema = {n: p.detach().clone() for n, p in e.encoder.named_parameters()}
-        t = load_file(str(last / "optim.safetensors"))
-        sd = {"param_groups": st["optimizer"]["param_groups"], "state": {}}
-        for pid, meta in st["optimizer"]["state"].items():
-            sd["state"][int(pid)] = {**meta, **{k.split(".", 1)[1]: v for k, v in t.items() if k.startswith(f"{pid}.")}}
-        opt.load_state_dict(sd)
-        torch.set_rng_state(t["torch_rng"])
+        load_optim_files(opt, st["optimizer"], load_file(str(last / "optim.safetensors")))
         if hasattr(data, "load_state") and st.get("data"):
             data.load_state(st["data"])
         step = st["step"]
         log.info("stage P resumed at step %d", step)
 
     def save():
-        tmp = out / ".last.tmp"
-        tmp.mkdir(parents=True, exist_ok=True)
+        tmp = fresh_dir(out / ".last.tmp")
         extra = {"step": step, "stage": "P"}
         save_checkpoint(model, tmp / "model.safetensors", extra=extra)
         raw = {n: p.detach().clone() for n, p in model.encoder.named_parameters()}
@@ -258,29 +252,18 @@ def fit_motion(
             for n, p in model.encoder.named_parameters():
                 p.copy_(raw[n])
         save_file({k: v.contiguous() for k, v in probe.state_dict().items()}, str(tmp / "probe.safetensors"))
-        osd = opt.state_dict()
-        tensors, meta = {"torch_rng": torch.get_rng_state()}, {}
-        for pid, s in osd["state"].items():
-            meta[str(pid)] = {k: v for k, v in s.items() if not torch.is_tensor(v)}
-            tensors.update({f"{pid}.{k}": v.contiguous() for k, v in s.items() if torch.is_tensor(v)})
+        tensors, opt_meta = optim_files(opt)
         save_file(tensors, str(tmp / "optim.safetensors"))
         state = {
             "step": step,
             "stage": "P",
             "motion_config": asdict(mc),
             "model_config": cfg.to_dict(),
-            "optimizer": {"param_groups": osd["param_groups"], "state": meta},
+            "optimizer": opt_meta,
             "data": data.state() if hasattr(data, "state") else {},
         }
         (tmp / "state.json").write_text(json.dumps(state, indent=1))
-        old = out / ".last.old"
-        if old.exists():
-            for f in old.iterdir():
-                f.unlink()
-            old.rmdir()
-        if last.exists():
-            last.rename(old)
-        tmp.rename(last)
+        swap_in(tmp, last)
 
     bar = None
     if progress:

@@ -115,6 +115,49 @@ def compute_losses(model: ABotRecon, batch: dict, tc: TrainConfig, probe=None) -
     return res
 
 
+def optim_files(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict]:
+    """An optimizer's state as safetensors tensors (``"{param}.{key}"`` + the
+    torch RNG) and JSON metadata (param groups, non-tensor state)."""
+    sd = opt.state_dict()
+    tensors: dict[str, torch.Tensor] = {"torch_rng": torch.get_rng_state()}
+    meta: dict = {"param_groups": [dict(g) for g in sd["param_groups"]], "state": {}}
+    for pid, st in sd["state"].items():
+        meta["state"][str(pid)] = {k: v for k, v in st.items() if not torch.is_tensor(v)}
+        tensors.update({f"{pid}.{k}": v.detach().cpu().contiguous() for k, v in st.items() if torch.is_tensor(v)})
+    return tensors, meta
+
+
+def load_optim_files(opt: torch.optim.Optimizer, meta: dict, tensors: dict[str, torch.Tensor]) -> None:
+    """Inverse of ``optim_files`` (also restores the torch RNG)."""
+    sd = {"param_groups": meta["param_groups"], "state": {}}
+    for pid, st in meta["state"].items():
+        sd["state"][int(pid)] = {**st, **{k.split(".", 1)[1]: v for k, v in tensors.items() if k.startswith(f"{pid}.")}}
+    opt.load_state_dict(sd)
+    torch.set_rng_state(tensors["torch_rng"])
+
+
+def fresh_dir(tmp: Path) -> Path:
+    """An empty directory to write a checkpoint into before ``swap_in``."""
+    if tmp.exists():
+        for f in tmp.iterdir():
+            f.unlink()
+    tmp.mkdir(parents=True, exist_ok=True)
+    return tmp
+
+
+def swap_in(tmp: Path, d: Path) -> None:
+    """Replace checkpoint dir ``d`` by ``tmp`` (the previous one kept as ``.NAME.old``):
+    a crash at any point leaves a complete checkpoint."""
+    if d.exists():
+        old = d.with_name(f".{d.name}.old")
+        if old.exists():
+            for f in old.iterdir():
+                f.unlink()
+            old.rmdir()
+        d.rename(old)
+    tmp.rename(d)
+
+
 class Trainer:
     def __init__(self, model: ABotRecon, tc: TrainConfig, out_dir: str | Path, device: str = "cpu", probe_init=None):
         """``probe_init``: stage P's ``probe.safetensors`` to start the
@@ -199,26 +242,11 @@ class Trainer:
         if self.rank != 0:
             return self.out / tag
         d = self.out / tag
-        tmp = self.out / f".{tag}.tmp"
-        if tmp.exists():
-            for f in tmp.iterdir():
-                f.unlink()
-        tmp.mkdir(parents=True, exist_ok=True)
+        tmp = fresh_dir(self.out / f".{tag}.tmp")
         extra = {"step": self.step, "stage": self.tc.stage}
         save_checkpoint(self.model, tmp / "model.safetensors", extra=extra)
         save_checkpoint(self.ema_model(), tmp / "ema.safetensors", extra={**extra, "ema": self.tc.ema})
-        opt_t, opt_meta = {}, {"param_groups": [], "state": {}}
-        sd = self.opt.state_dict()
-        for g in sd["param_groups"]:
-            opt_meta["param_groups"].append(dict(g))
-        for pid, st in sd["state"].items():
-            opt_meta["state"][str(pid)] = {}
-            for k, v in st.items():
-                if torch.is_tensor(v):
-                    opt_t[f"{pid}.{k}"] = v.detach().cpu().contiguous()
-                else:
-                    opt_meta["state"][str(pid)][k] = v
-        opt_t["torch_rng"] = torch.get_rng_state()
+        opt_t, opt_meta = optim_files(self.opt)
         save_file(opt_t, str(tmp / "optim.safetensors"))
         state = {
             "step": self.step,
@@ -234,14 +262,7 @@ class Trainer:
                 {k: v.detach().cpu().contiguous() for k, v in self.probe.state_dict().items()},
                 str(tmp / "probe.safetensors"),
             )
-        if d.exists():
-            old = self.out / f".{tag}.old"
-            if old.exists():
-                for f in old.iterdir():
-                    f.unlink()
-                old.rmdir()
-            d.rename(old)
-        tmp.rename(d)
+        swap_in(tmp, d)
         return d
 
     def load(self, ckpt_dir: str | Path) -> dict:
@@ -254,17 +275,9 @@ class Trainer:
         ema, _ = load_checkpoint(d / "ema.safetensors")
         self.ema = {n: p.detach().clone().to(self.device) for n, p in ema.named_parameters()}
         t = load_file(str(d / "optim.safetensors"))
-        sd = {"param_groups": state["optimizer"]["param_groups"], "state": {}}
-        for pid, meta in state["optimizer"]["state"].items():
-            st = dict(meta)
-            for k in list(t):
-                if k.startswith(f"{pid}."):
-                    st[k.split(".", 1)[1]] = t[k]
-            sd["state"][int(pid)] = st
         if self.probe is not None and (d / "probe.safetensors").is_file():
             self.probe.load_state_dict(load_file(str(d / "probe.safetensors")))
-        self.opt.load_state_dict(sd)
-        torch.set_rng_state(t["torch_rng"])
+        load_optim_files(self.opt, state["optimizer"], t)
         self.step = state["step"]
         return state.get("data", {})
 
