@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 from abot_edge import StreamingReconstructor
 from abot_edge.metrics import constant_velocity, evaluate
+from abot_edge.package import load_package
 from abot_edge.se3 import make_T, relative_steps, so3_log
 
 from .sim import SimCamera
@@ -106,8 +107,6 @@ def evaluate_sequence(
     """One held-out sequence. ``recon_every=n`` also scores the dense points of
     every n-th frame (rendered at the package resolution so pixels correspond)."""
     if recon_every:
-        from abot_edge.package import load_package
-
         pkg = load_package(model_dir)
         width, height = pkg.width, pkg.height
     cam = SimCamera(scene, traj, n_frames=n_frames, width=width, height=height, seed=seed)
@@ -115,6 +114,7 @@ def evaluate_sequence(
     T_gt = cam.poses
     t = cam.times
     pred_pts = []
+    units = "relative"
     with StreamingReconstructor(
         model_dir, pose_only=not recon_every, dense_every=max(1, recon_every), refiner=refiner
     ) as rec:
@@ -126,6 +126,7 @@ def evaluate_sequence(
                 pred_pts.append((i, r.points_cam))
         T_est = np.stack(T_est)
         fps_ms = rec.graph_latency_ms()
+        units = rec.package.units
     keep = ("ate_rmse", "rpe_t", "rpe_r", "scale")
     row = {"scene": scene, "trajectory": traj, "seed": seed, "frames": n_frames, "latency_ms": fps_ms}
     for name, T in (("model", T_est), ("constant_velocity", constant_velocity(T_gt))) + (
@@ -134,6 +135,8 @@ def evaluate_sequence(
         r = evaluate(t, T_gt, t, T, "sim3", deltas=(1,), max_diff=1e-6)
         row[name] = {k: r[k] for k in keep}
         row[name]["response"] = pose_response(T, T_gt)
+    if units == "metric":  # metres out of the model: also scored without the scale fit
+        row["model"]["ate_se3"] = evaluate(t, T_gt, t, T_est, "se3", deltas=(1,), max_diff=1e-6)["ate_rmse"]
     if pred_pts:
         from abot_edge.recon_metrics import recon_metrics
 
@@ -184,6 +187,7 @@ def heldout_table(
     beats_cv = {k: mean["model"][k] < mean["constant_velocity"][k] for k in ("ate_rmse", "rpe_t", "rpe_r")}
     return {
         "model_dir": str(model_dir),
+        "units": load_package(model_dir, verify_checksums=False).units,
         "refiner": refiner,
         "rows": rows,
         "mean": mean,

@@ -353,7 +353,17 @@ def make_trajectory(kind: str, n: int, fps: float, seed: int, scene_name: str, s
             pos = np.c_[xy, np.full(n, 1.6)]
         return _poses_from_path(pos), t
     if kind.startswith("real:"):
-        return real_trajectory(kind.split(":", 1)[1], n, fps, shared, scene_name), t
+        # real:NAME from the recording's start; real:NAME@S from S seconds in;
+        # real:NAME@* from a seed-drawn point (training: many stretches of one recording)
+        name, _, at = kind.split(":", 1)[1].partition("@")
+        if at == "*":
+            start = float(rng.uniform(0.0, 1.0))  # a fraction of the recording, turned into seconds below
+        else:
+            try:
+                start = float(at) if at else 0.0
+            except ValueError:
+                raise ValueError(f"{kind=}: expected real:NAME, real:NAME@SECONDS or real:NAME@*") from None
+        return real_trajectory(name, n, fps, shared, scene_name, start=start, start_fraction=at == "*"), t
     raise ValueError(f"unknown trajectory {kind=}; one of drive, handheld, quadruped, orbit, real:NAME")
 
 
@@ -368,10 +378,20 @@ _KITTI_TO_ENU = np.array([[1, 0, 0], [0, 0, 1], [0, -1, 0]], float)  # world: x 
 _BODY_TO_CAM = np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]], float)  # columns: cam x,y,z in body (x fwd, z up)
 
 
-def real_trajectory(name: str, n: int, fps: float, shared: Path | None, scene_name: str = "room") -> np.ndarray:
+def real_trajectory(
+    name: str,
+    n: int,
+    fps: float,
+    shared: Path | None,
+    scene_name: str = "room",
+    start: float = 0.0,
+    start_fraction: bool = False,
+) -> np.ndarray:
     """A recorded ground-truth trajectory sampled at ``fps`` by its own
-    timestamps (ping-pong when it is shorter than ``n`` frames), moved to
-    start in the scene's free area, scaled to fit it, with OpenCV camera axes."""
+    timestamps from ``start`` s in (a fraction of the recording's length when
+    ``start_fraction``; ping-pong when the rest is shorter than ``n`` frames),
+    moved to start in the scene's free area, scaled to fit it, with OpenCV
+    camera axes."""
     from abot_edge.trajectory import read_trajectory
 
     if name not in REAL:
@@ -382,8 +402,10 @@ def real_trajectory(name: str, n: int, fps: float, shared: Path | None, scene_na
         raise SourceError(f"{str(path)!r} missing: real trajectories come from shared/data/trajectories")
     fmt = REAL[name][1]
     ts, T = read_trajectory(path, fmt)
-    want = ts[0] + np.arange(n) / fps
     span = ts[-1] - ts[0]
+    if start < 0 or (start_fraction and start > 1):
+        raise ValueError(f"{start=} must be >= 0 (a fraction in [0, 1] when start_fraction)")
+    want = ts[0] + (start * span if start_fraction else start) + np.arange(n) / fps
     if want[-1] > ts[-1]:  # ping-pong in time
         ph = (want - ts[0]) % (2 * span)
         want = ts[0] + np.where(ph > span, 2 * span - ph, ph)

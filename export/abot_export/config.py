@@ -10,6 +10,8 @@ import dataclasses
 import json
 from dataclasses import dataclass
 
+UNITS = ("relative", "metric")
+
 
 @dataclass(frozen=True)
 class ModelConfig:
@@ -53,8 +55,15 @@ class ModelConfig:
     refiner_kernel: int = 3
     refiner_dilations: tuple[int, ...] = (1, 2, 4)
     use_refiner: bool = True
+    # what a unit of the outputs (points, translations) is: "relative" = the
+    # training clip's mean depth (Pi3/DUSt3R), so it drifts with the scene
+    # along a stream; "metric" = metres of the training data (the paper's
+    # unit-normalised datasets), so steps compose at one scale
+    units: str = "relative"
 
     def __post_init__(self) -> None:
+        if self.units not in UNITS:
+            raise ValueError(f"unknown units={self.units!r}; one of {UNITS}")
         if self.img_h % self.patch or self.img_w % self.patch:
             raise ValueError(f"{self.img_h=} and {self.img_w=} must be multiples of {self.patch=}")
         for dim, heads, what in (

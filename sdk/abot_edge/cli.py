@@ -181,6 +181,7 @@ def run_stream(args) -> dict:
             "error": error,
             "source": args.source,
             "model": str(args.model),
+            "units": rec.package.units,
             "provider": args.provider,
             "pose_only": args.pose_only,
             "frames": rec.stats["frames"],
@@ -425,7 +426,7 @@ def cmd_train(args) -> int:
     _need_export()
     import torch
     from abot_export.config import get_config
-    from abot_export.train.data import SimClips
+    from abot_export.train.data import MIXES, SimClips
     from abot_export.train.trainer import TrainConfig, fit, make_model
 
     if args.threads:
@@ -449,6 +450,11 @@ def cmd_train(args) -> int:
         from abot_export.checkpoint import load_checkpoint
 
         model, _ = load_checkpoint(out / "last" / "model.safetensors")
+    elif args.units and args.units != model.cfg.units:
+        # e.g. a relative-unit checkpoint fine-tuned to metres: the checkpoint
+        # (and so the package's manifest) says which unit its outputs are in
+        info["units"] = {"from": model.cfg.units, "to": args.units}
+        model.cfg = model.cfg.with_(units=args.units)
     tc = TrainConfig(
         stage=args.stage,
         steps=args.steps,
@@ -474,6 +480,7 @@ def cmd_train(args) -> int:
         model.cfg.img_w,
         model.cfg.img_h,
         tc.clip_len,
+        mix=MIXES[args.mix],
         seed_base=seed_base,
         interval=_interval(args.interval),
         fps=args.sim_fps,
@@ -734,7 +741,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--max-frames", type=int, default=None)
     r.add_argument("--stride", type=int, default=1)
     r.add_argument("--threads", type=int, default=None)
-    r.add_argument("--voxel", type=float, default=0.05, help="map voxel size (model units)")
+    r.add_argument("--voxel", type=float, default=0.05, help="map voxel size (the package's units: metres when metric)")
     r.add_argument("--conf", type=float, default=0.1, help="map confidence threshold (sigmoid)")
     r.add_argument("--npz", action="store_true", help="also write frames/NNNNNN.npz per frame")
     r.add_argument("--serial", default=None, help="stream poses out: PORT[:BAUD] (e.g. /dev/ttyUSB0:921600)")
@@ -810,6 +817,18 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--ckpt-every", type=int, default=100)
     t.add_argument("--threads", type=int, default=None)
     t.add_argument("--device", default="cpu")
+    t.add_argument(
+        "--mix",
+        default="synthetic",
+        choices=["synthetic", "with-real"],
+        help="simulated trajectories: synthetic walks/drives/orbits, or + recorded ones (TUM fr1/xyz, EuRoC V1_02)",
+    )
+    t.add_argument(
+        "--units",
+        default=None,
+        choices=["relative", "metric"],
+        help="output unit: the clip's mean depth (relative) or metres (metric); default: the --init's, else relative",
+    )
     t.add_argument("--adjacent-only", action="store_true", help="ablation: adjacent-pair pose loss only")
     t.add_argument("--cpu-bf16", action="store_true")
     t.add_argument("--weight-decay", type=float, default=0.05, help="AdamW decoupled weight decay")

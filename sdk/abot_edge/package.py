@@ -78,6 +78,12 @@ class ModelPackage:
         return "refiner" in self.graphs
 
     @property
+    def units(self) -> str:
+        """What one unit of the outputs is: "metric" (metres) or "relative"
+        (a scene-depth unit that drifts along a stream; Sim(3)-align it)."""
+        return str(self.config.get("units", "relative"))
+
+    @property
     def tolerance(self) -> dict:
         return self.manifest.get("tolerance", {})
 

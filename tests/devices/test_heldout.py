@@ -12,6 +12,24 @@ def test_heldout_table_structure(tiny_package):
     assert set(res["model_beats_constant_velocity"]) == {"ate_rmse", "rpe_t", "rpe_r"}
     rc = res["rows"][0]["recon"]
     assert 0 <= rc["f1"] <= 1 and rc["chamfer"] > 0
+    assert res["units"] == "relative" and "ate_se3" not in res["rows"][0]["model"]
+
+
+def test_metric_package_is_also_scored_without_the_scale_fit(tiny_package, tmp_path):
+    import json
+    import shutil
+
+    from abot_edge.package import load_package
+
+    pkg = tmp_path / "metric"
+    shutil.copytree(tiny_package, pkg)
+    m = json.loads((pkg / "manifest.json").read_text())
+    m["config"]["units"] = "metric"
+    (pkg / "manifest.json").write_text(json.dumps(m))
+    assert load_package(pkg).units == "metric" and load_package(tiny_package).units == "relative"
+    res = heldout_table(pkg, n_frames=8, sequences=(("room", "handheld"),), vo=False)
+    row = res["rows"][0]["model"]
+    assert res["units"] == "metric" and row["ate_se3"] >= row["ate_rmse"] - 1e-9  # the scale fit only helps
 
 
 def test_classical_vo_tracks_a_turning_walk():

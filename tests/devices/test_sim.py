@@ -81,3 +81,25 @@ def test_real_trajectories_when_available(shared_dir):
         R = cam.poses[:, :3, :3]
         assert np.abs(R @ R.transpose(0, 2, 1) - np.eye(3)).max() < 1e-6
         assert np.linalg.norm(np.diff(cam.poses[:, :3, 3], axis=0), axis=1).sum() > 0.05, traj
+
+
+def test_real_trajectory_stretches_and_the_held_out_one_stays_out(shared_dir):
+    if not (shared_dir / "data" / "trajectories").is_dir():
+        pytest.skip("shared trajectories not available")
+    from abot_devices.heldout import HELDOUT
+    from abot_export.train.data import MIXES
+
+    def pos(traj, seed):
+        return SimCamera("room", traj, n_frames=30, seed=seed, shared=shared_dir).poses[:, :3, 3]
+
+    whole = pos("real:fr1_xyz", 1)
+    assert np.array_equal(whole, pos("real:fr1_xyz@0", 2))  # no offset: the recording's start
+    steps = lambda p: np.diff(p, axis=0)  # noqa: E731 (positions are re-anchored: compare motions)
+    a, b = steps(pos("real:fr1_xyz@*", 1)), steps(pos("real:fr1_xyz@*", 2))
+    assert not np.allclose(a, b) and not np.allclose(a, steps(whole))  # seed-drawn stretches differ
+    assert np.allclose(a, steps(pos("real:fr1_xyz@*", 1)))  # and repeat for the same seed
+    with pytest.raises(ValueError, match="SECONDS"):
+        pos("real:fr1_xyz@soon", 1)
+    held = {t.split("@")[0] for _, t in HELDOUT if t.startswith("real:")}
+    for mix in MIXES.values():
+        assert not held & {t.split("@")[0] for _, t in mix}

@@ -269,3 +269,43 @@ def test_normalise_clip_mean_depth_one_and_sky_only_clip_kept_in_metres():
     p, Tn, scale = L.normalise_clip(pts, valid, T)
     assert abs(float((p[0, ..., 2]).mean()) - 1.0) < 1e-5
     assert float(scale[1]) == 1.0 and torch.allclose(Tn[1], T[1])
+
+
+def test_metric_model_is_scored_in_the_clip_unit(clips):
+    """A metric model whose outputs are a relative model's times the clip's
+    scale gets the same losses; the same outputs read as relative do not."""
+    from abot_export.train.trainer import compute_losses
+
+    batch = clips[0]
+    rel = build_model(CFG, seed=0).eval()
+    pts_gt = L.points_from_depth(batch["depth"], batch["K"])
+    _, _, scale = L.normalise_clip(pts_gt, (batch["depth"] > 0).float(), batch["T_world_cam"])
+    assert float(scale) > 1.5  # a clip whose metres differ from its unit
+
+    class Metres(torch.nn.Module):
+        def __init__(self, inner, units):
+            super().__init__()
+            self.inner, self.cfg = inner, inner.cfg.with_(units=units)
+
+        def forward_sequence(self, images, refine=True):
+            out = dict(self.inner.forward_sequence(images, refine=refine))
+            out["T_prev_cur"] = L.scale_translation(out["T_prev_cur"], scale.to(out["T_prev_cur"].dtype))
+            out["points"] = out["points"] * scale.float()[:, None, None, None, None]
+            return out
+
+    tc = TrainConfig(stage="I", steps=1)
+    with torch.no_grad():
+        a = compute_losses(rel, batch, tc)
+        b = compute_losses(Metres(rel, "metric"), batch, tc)
+        c = compute_losses(Metres(rel, "relative"), batch, tc)
+    for k in ("pose", "pts", "normal", "loss"):
+        assert torch.allclose(a[k].float(), b[k].float(), rtol=1e-5, atol=1e-7), k
+    assert c["pts"] > 2 * a["pts"]
+
+
+def test_units_is_part_of_the_config_and_checked():
+    assert CFG.units == "relative"
+    assert CFG.with_(units="metric").to_dict()["units"] == "metric"
+    assert get_config("tiny").__class__.from_dict({**CFG.to_dict(), "units": "metric"}).units == "metric"
+    with pytest.raises(ValueError, match="units"):
+        CFG.with_(units="feet")

@@ -103,6 +103,15 @@ TRAIN_MIX = (
     ("field", "handheld"),
     ("loop", "orbit"),
 )
+# + recorded trajectories (TUM fr1/xyz, EuRoC V1_02) from seed-drawn points in
+# them: lateral and vertical translations with rotation that the synthetic
+# walks lack. The held-out fr2_desk recording is not among them.
+TRAIN_MIX_REAL = TRAIN_MIX + (
+    ("room", "real:fr1_xyz@*"),
+    ("room", "real:euroc_v102@*"),
+    ("field", "real:fr1_xyz@*"),
+)
+MIXES = {"synthetic": TRAIN_MIX, "with-real": TRAIN_MIX_REAL}
 
 
 class SimClips:

@@ -1,8 +1,9 @@
 """Composition-aware losses (paper "Composition-aware Loss Functions") and the
 Pi3-style local geometry losses.
 
-Ground truth arrives scale-normalised per clip (``normalise_clip``), so the
-model predicts points and translations in one consistent unit.
+Ground truth arrives scale-normalised per clip (``normalise_clip``). A
+``relative`` model predicts points and translations in that unit; a ``metric``
+one predicts metres, divided by the same clip scale before the losses.
 """
 
 from __future__ import annotations
@@ -124,6 +125,13 @@ def normalise_clip(points_gt, valid, T_world_cam):
     T = T_world_cam.clone()
     T[..., :3, 3] = T[..., :3, 3] / scale[:, None, None]
     return pts, T, scale
+
+
+def scale_translation(T: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+    """``T [B, ..., 4, 4]`` with its translations multiplied by ``s [B]`` (a copy; differentiable)."""
+    view = s.reshape(-1, *([1] * (T.dim() - 1)))
+    t = T[..., :3, 3:] * view
+    return torch.cat([torch.cat([T[..., :3, :3], t], -1), T[..., 3:, :]], -2)
 
 
 def point_loss(points_pred, points_gt, valid) -> torch.Tensor:

@@ -88,10 +88,15 @@ def compute_losses(model: ABotRecon, batch: dict, tc: TrainConfig, probe=None) -
     out = model.forward_sequence(batch["images"], refine=tc.stage != "I")
     pts_gt = L.points_from_depth(batch["depth"], batch["K"])
     valid = (batch["depth"] > 0).float()
-    pts_gt, T_gt, _ = L.normalise_clip(pts_gt, valid, batch["T_world_cam"])
+    pts_gt, T_gt, scale = L.normalise_clip(pts_gt, valid, batch["T_world_cam"])
     T_rel = out["T_prev_cur"].double()
-    res = L.pose_loss(T_rel, T_gt, cfg.window, tc.gamma, tc.w_trans, tc.w_rot, tc.adjacent_only)
     pts = out["points"].float()
+    if cfg.units == "metric":
+        # the model answers in metres; the losses compare in the clip's unit,
+        # so a drive's metre-long steps and a room's centimetres weigh alike
+        T_rel = L.scale_translation(T_rel, 1.0 / scale.double())
+        pts = pts / scale.float()[:, None, None, None, None]
+    res = L.pose_loss(T_rel, T_gt, cfg.window, tc.gamma, tc.w_trans, tc.w_rot, tc.adjacent_only)
     res["pts"] = L.point_loss(pts, pts_gt, valid)
     res["normal"] = L.normal_loss(pts, pts_gt, valid)
     res["smooth"] = L.smooth_loss(out["dw"].float())
