@@ -7,6 +7,9 @@
 #   I    the paper's stage I from P45's raw encoder, adjacent-pair pose loss, 30 fps with strides 1-2,
 #        P's probes kept as an auxiliary loss
 #   II   the refiner (fresh, zero residual) + the rest at a lower rate, full composition loss
+#   IM   stage I again from II's EMA with metric outputs (--units metric: metres, losses in the clip unit),
+#        stopped at 1050 of a 1500-step schedule and resumed to the end (the same as one run to 1500)
+#   IIM  stage II on IM's raw weights: fresh refiner, composition loss (the shipped default)
 # THREADS (default 2) per run; the stop steps are those of the shipped model.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
@@ -21,5 +24,11 @@ train --stage P --steps 1500 --stop-at 350 --lr 5e-4 --warmup 50 --data sim:9000
 train --stage I --steps 3600 --stop-at "$I_STOP" --lr 3e-4 --warmup 100 --clip-len 10 --sim-fps 30 --interval 1,2 \
   --w-flow 0.05 --adjacent-only --data sim:950000 --init runs/edge_motion_fps45/last/model.safetensors \
   --out runs/edge_p45_adj
-train --stage II --steps 600 --lr 4e-5 --warmup 30 --clip-len 10 --sim-fps 30 --interval 1,2 --w-flow 0.05 \
+train --stage II --steps 400 --lr 4e-5 --warmup 30 --clip-len 10 --sim-fps 30 --interval 1,2 --w-flow 0.05 \
   --ema 0.99 --data sim:980000 --init runs/edge_p45_adj/last/model.safetensors --reinit refiner --out runs/edge_p45_II
+# runs/edge_p45_II/final (committed) is that run's finished last/: the relative-unit default of session 3
+[ -d runs/edge_p45_II/final ] || cp -r runs/edge_p45_II/last runs/edge_p45_II/final
+train --stage I --steps 1500 --lr 1.5e-4 --warmup 50 --clip-len 10 --sim-fps 30 --interval 1,2 --w-flow 0.05 \
+  --adjacent-only --units metric --data sim:600000 --init runs/edge_p45_II/final/ema.safetensors --out runs/edge_metric_I
+train --stage II --steps 500 --lr 4e-5 --warmup 30 --clip-len 10 --sim-fps 30 --interval 1,2 --w-flow 0.05 \
+  --ema 0.99 --data sim:640000 --init runs/edge_metric_I/last/model.safetensors --reinit refiner --out runs/edge_metric_II

@@ -81,6 +81,27 @@ def pose_response(T_est: np.ndarray, T_gt: np.ndarray) -> dict:
     return {"rot_std_ratio": float(a.std() / max(b.std(), 1e-12)), "rot_corr": corr, "trans_dir_cos": float(cos.mean())}
 
 
+def rpe_t_parts(T_est: np.ndarray, T_gt: np.ndarray, t: np.ndarray) -> dict:
+    """Where the translation error comes from: RPE_t (Sim(3), gap 1) of the
+    estimate rebuilt with the true step lengths (what is left is direction
+    error) and with the true step directions (length error)."""
+
+    def chain(S, T0):
+        out = [T0]
+        for step in S:
+            out.append(out[-1] @ step)
+        return np.stack(out)
+
+    Sg, Se = relative_steps(T_gt), relative_steps(T_est)
+    ng = np.linalg.norm(Sg[:, :3, 3], axis=1, keepdims=True)
+    ne = np.linalg.norm(Se[:, :3, 3], axis=1, keepdims=True)
+    true_len, true_dir = Se.copy(), Sg.copy()
+    true_len[:, :3, 3] = Se[:, :3, 3] / np.maximum(ne, 1e-12) * ng
+    true_dir[:, :3, 3] = Sg[:, :3, 3] / np.maximum(ng, 1e-12) * ne
+    score = lambda T: evaluate(t, T_gt, t, T, "sim3", deltas=(1,), max_diff=1e-6)["rpe_t"]  # noqa: E731
+    return {"true_length": score(chain(true_len, T_est[0])), "true_direction": score(chain(true_dir, T_gt[0]))}
+
+
 def gt_world_points(cam: SimCamera, i: int) -> np.ndarray:
     """Ground-truth world points of frame i's pixels ``[H, W, 3]`` (NaN where no surface)."""
     f = cam.frame_with_gt(i)
@@ -103,13 +124,15 @@ def evaluate_sequence(
     vo: bool = True,
     recon_every: int = 0,
     refiner: bool = True,
+    fps: float = 15.0,
 ) -> dict:
-    """One held-out sequence. ``recon_every=n`` also scores the dense points of
-    every n-th frame (rendered at the package resolution so pixels correspond)."""
+    """One held-out sequence (``fps``: the camera's rate; the published
+    table is at 15). ``recon_every=n`` also scores the dense points of every
+    n-th frame (rendered at the package resolution so pixels correspond)."""
     if recon_every:
         pkg = load_package(model_dir)
         width, height = pkg.width, pkg.height
-    cam = SimCamera(scene, traj, n_frames=n_frames, width=width, height=height, seed=seed)
+    cam = SimCamera(scene, traj, n_frames=n_frames, width=width, height=height, seed=seed, fps=fps)
     images = [f.image for f in cam]
     T_gt = cam.poses
     t = cam.times
@@ -128,13 +151,14 @@ def evaluate_sequence(
         fps_ms = rec.graph_latency_ms()
         units = rec.package.units
     keep = ("ate_rmse", "rpe_t", "rpe_r", "scale")
-    row = {"scene": scene, "trajectory": traj, "seed": seed, "frames": n_frames, "latency_ms": fps_ms}
+    row = {"scene": scene, "trajectory": traj, "seed": seed, "frames": n_frames, "fps": fps, "latency_ms": fps_ms}
     for name, T in (("model", T_est), ("constant_velocity", constant_velocity(T_gt))) + (
         (("classical_vo", classical_vo(images, cam.K)),) if vo else ()
     ):
         r = evaluate(t, T_gt, t, T, "sim3", deltas=(1,), max_diff=1e-6)
         row[name] = {k: r[k] for k in keep}
         row[name]["response"] = pose_response(T, T_gt)
+    row["model"]["rpe_t_parts"] = rpe_t_parts(T_est, T_gt, t)
     if units == "metric":  # metres out of the model: also scored without the scale fit
         row["model"]["ate_se3"] = evaluate(t, T_gt, t, T_est, "se3", deltas=(1,), max_diff=1e-6)["ate_rmse"]
     if pred_pts:
@@ -161,6 +185,7 @@ def heldout_table(
     sequences=HELDOUT,
     recon_every: int = 0,
     refiner: bool = True,
+    fps: float = 15.0,
 ) -> dict:
     rows = []
     for k, (scene, traj) in enumerate(sequences):
@@ -175,6 +200,7 @@ def heldout_table(
                     vo=vo,
                     recon_every=recon_every,
                     refiner=refiner,
+                    fps=fps,
                 )
             )
     methods = [m for m in ("model", "constant_velocity", "classical_vo") if m in rows[0]]
@@ -184,6 +210,9 @@ def heldout_table(
             k: float(np.mean([r[m]["response"][k] for r in rows]))
             for k in ("rot_std_ratio", "rot_corr", "trans_dir_cos")
         }
+    mean["model"]["rpe_t_parts"] = {
+        k: float(np.mean([r["model"]["rpe_t_parts"][k] for r in rows])) for k in ("true_length", "true_direction")
+    }
     beats_cv = {k: mean["model"][k] < mean["constant_velocity"][k] for k in ("ate_rmse", "rpe_t", "rpe_r")}
     return {
         "model_dir": str(model_dir),

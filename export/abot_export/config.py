@@ -28,6 +28,11 @@ class ModelConfig:
     # early fusion: the patch embedding also sees the previous frame (6 input
     # channels); the encoder graph then takes ``image_prev``. Small presets only.
     stem_prev: bool = False
+    # with stem_prev: a second, coarse view of the fused pair (2x average-pooled,
+    # a 2-patch-wide kernel at the same token grid, summed into the patch
+    # embedding) that sees displacements up to a patch, where the fine stem
+    # sees about half of one (fast motion at 15 fps)
+    stem_coarse: bool = False
     # encoder (DINOv2-style ViT with registers)
     enc_dim: int = 64
     enc_depth: int = 2
@@ -62,6 +67,8 @@ class ModelConfig:
     units: str = "relative"
 
     def __post_init__(self) -> None:
+        if self.stem_coarse and not (self.stem_prev and self.patch % 2 == 0):
+            raise ValueError("stem_coarse needs stem_prev=True and an even patch size")
         if self.units not in UNITS:
             raise ValueError(f"unknown units={self.units!r}; one of {UNITS}")
         if self.img_h % self.patch or self.img_w % self.patch:
@@ -244,6 +251,9 @@ PRESETS: dict[str, ModelConfig] = {
 }
 
 
+# edge + the coarse fused stem (an experiment: a wider motion reach for the same tokens)
+PRESETS["edge-coarse"] = PRESETS["edge"].with_(name="edge-coarse", stem_coarse=True)
+
 # Measured parameter counts (total, and without the refiner); tests rebuild each
 # preset on the meta device and assert these.
 PARAM_COUNTS: dict[str, tuple[int, int]] = {
@@ -251,6 +261,7 @@ PARAM_COUNTS: dict[str, tuple[int, int]] = {
     "small": (10_576_415, 10_283_548),
     "base": (338_516_511, 335_471_388),
     "edge": (3_160_351, 2_934_812),
+    "edge-coarse": (3_311_007, 3_085_468),
     "large": (1_002_787_775, 998_033_180),
 }
 

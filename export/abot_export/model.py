@@ -48,6 +48,8 @@ class Encoder(nn.Module):
         self.cfg = cfg
         self.patch_embed = nn.Module()
         self.patch_embed.proj = nn.Conv2d(6 if cfg.stem_prev else 3, C, cfg.patch, cfg.patch)
+        if cfg.stem_coarse:  # on the 2x-pooled pair: kernel = 2 patches of the image, stride = 1 patch
+            self.patch_embed.coarse = nn.Conv2d(6, C, cfg.patch, cfg.patch // 2)
         self.cls_token = nn.Parameter(torch.zeros(1, 1, C))
         self.pos_embed = nn.Parameter(torch.zeros(1, 1 + cfg.enc_pos_grid**2, C))
         self.register_tokens = nn.Parameter(torch.zeros(1, cfg.enc_registers, C))
@@ -74,7 +76,12 @@ class Encoder(nn.Module):
         """x ``[N, 3, H, W]`` ImageNet-normalised -> patch tokens ``[N, P, C]``."""
         N = x.shape[0]
         pos = self.interpolated_pos_embed() if pos_embed is None else pos_embed
-        x = self.patch_embed.proj(x).flatten(2).transpose(1, 2)  # [N, P, C]
+        fine = self.patch_embed.proj(x)  # [N, C, gh, gw]
+        if self.cfg.stem_coarse:
+            s = self.cfg.patch // 2  # pad the pooled image so the coarse grid is the fine one, centred
+            c = F.pad(F.avg_pool2d(x, 2), (s // 2, s - s // 2, s // 2, s - s // 2), mode="replicate")
+            fine = fine + self.patch_embed.coarse(c)
+        x = fine.flatten(2).transpose(1, 2)  # [N, P, C]
         x = torch.cat([self.cls_token.expand(N, -1, -1), x], dim=1) + pos  # [N, 1 + P, C]
         x = torch.cat([x[:, :1], self.register_tokens.expand(N, -1, -1), x[:, 1:]], dim=1)  # [N, 1+R+P, C]
         for blk in self.blocks:

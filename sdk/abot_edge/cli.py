@@ -623,6 +623,7 @@ def cmd_heldout(args) -> int:
         vo=not args.no_vo,
         recon_every=args.recon_every,
         refiner=not args.no_refiner,
+        fps=args.fps,
     )
     return _emit(res, args.out)
 
@@ -868,6 +869,7 @@ def build_parser() -> argparse.ArgumentParser:
     ho.add_argument("--frames", type=int, default=150)
     ho.add_argument("--seeds", type=int, default=1)
     ho.add_argument("--no-vo", action="store_true")
+    ho.add_argument("--fps", type=float, default=15.0, help="camera rate (the published table is at 15)")
     ho.add_argument("--no-refiner", action="store_true", help="run the package without its refiner (ablation)")
     ho.add_argument("--recon-every", type=int, default=0, help="also score dense points every N-th frame")
     ho.add_argument("--out", default=None)

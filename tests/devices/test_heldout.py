@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 from abot_devices.heldout import HELDOUT_SEED_BASE, classical_vo, constant_velocity, heldout_table
 from abot_devices.sim import SimCamera
 from abot_edge.metrics import evaluate
@@ -8,7 +9,8 @@ def test_heldout_table_structure(tiny_package):
     res = heldout_table(tiny_package, n_frames=12, sequences=(("street", "drive"), ("room", "handheld")), recon_every=6)
     assert len(res["rows"]) == 2 and {r["seed"] for r in res["rows"]} >= {HELDOUT_SEED_BASE}
     for m in ("model", "constant_velocity", "classical_vo"):
-        assert set(res["mean"][m]) == {"ate_rmse", "rpe_t", "rpe_r", "response"}
+        assert set(res["mean"][m]) >= {"ate_rmse", "rpe_t", "rpe_r", "response"}
+    assert set(res["mean"]["model"]["rpe_t_parts"]) == {"true_length", "true_direction"}
     assert set(res["model_beats_constant_velocity"]) == {"ate_rmse", "rpe_t", "rpe_r"}
     rc = res["rows"][0]["recon"]
     assert 0 <= rc["f1"] <= 1 and rc["chamfer"] > 0
@@ -51,3 +53,21 @@ def test_pose_response_tells_a_constant_output_from_a_live_one():
     assert live["rot_std_ratio"] == np.float64(1.0) and live["rot_corr"] > 0.999 and live["trans_dir_cos"] > 0.999
     const = pose_response(constant_velocity(T), T)  # the same step every frame
     assert const["rot_std_ratio"] < 1e-6 and const["rot_corr"] == 0.0
+
+
+def test_rpe_t_parts_split_direction_from_length_error():
+    from abot_devices.heldout import rpe_t_parts
+    from abot_edge.se3 import relative_steps
+
+    cam = SimCamera("room", "handheld", n_frames=40, seed=HELDOUT_SEED_BASE + 5)
+    T, t = cam.poses, cam.times
+    assert max(rpe_t_parts(T, T, t).values()) < 1e-9
+    S = relative_steps(T)
+    rng = np.random.default_rng(0)
+    S[:, :3, 3] *= rng.uniform(0.5, 1.5, (len(S), 1))  # right directions, wrong lengths
+    out = [T[0]]
+    for step in S:
+        out.append(out[-1] @ step)
+    parts = rpe_t_parts(np.stack(out), T, t)
+    full = evaluate(t, T, t, np.stack(out), "sim3", deltas=(1,), max_diff=1e-6)["rpe_t"]
+    assert parts["true_length"] < 1e-6 and parts["true_direction"] == pytest.approx(full, rel=1e-6)

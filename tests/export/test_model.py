@@ -185,7 +185,7 @@ def test_own_checkpoint_round_trip(tmp_path, tiny):
 
 
 def test_config_presets_and_errors():
-    assert set(PRESETS) == {"tiny", "small", "base", "edge", "large"}
+    assert set(PRESETS) == {"tiny", "small", "base", "edge", "edge-coarse", "large"}
     assert ModelConfig.from_dict(PRESETS["small"].to_dict()) == PRESETS["small"]
     with pytest.raises(ValueError, match="unknown config"):
         get_config("huge")
@@ -218,8 +218,9 @@ def test_so3_helpers():
     assert (svd_orthogonalize(R.reshape(50, 9) * 3.0) - R).abs().max() < 1e-9
 
 
-def test_early_fusion_stem_streaming_equals_sequence():
-    cfg = get_config("tiny").with_(stem_prev=True, window=4)
+@pytest.mark.parametrize("coarse", [False, True], ids=["fine", "coarse"])
+def test_early_fusion_stem_streaming_equals_sequence(coarse):
+    cfg = get_config("tiny").with_(stem_prev=True, stem_coarse=coarse, window=4)
     model = build_model(cfg, seed=2, init="unit")
     imgs = _clip(cfg, 9, seed=6)
     with torch.no_grad():
@@ -257,3 +258,18 @@ def test_untrained_refiner_is_the_identity():
         b = model.forward_sequence(imgs, refine=False)
     assert torch.equal(a["dw"], torch.zeros_like(a["dw"]))
     assert torch.equal(a["T_prev_cur"], b["T_prev_cur"])
+
+
+def test_coarse_stem_is_live_on_the_fine_grid():
+    cfg = get_config("tiny").with_(stem_prev=True, stem_coarse=True, window=4)
+    model = build_model(cfg, seed=2, init="unit")
+    imgs = _clip(cfg, 3, seed=4)
+    x, prev = imgs[:, 2], imgs[:, 1]
+    with torch.no_grad():  # zeroing the coarse branch changes the tokens; the grid is the fine one
+        a = model.encode(x, images_prev=prev)
+        model.encoder.patch_embed.coarse.weight.zero_()
+        model.encoder.patch_embed.coarse.bias.zero_()
+        b = model.encode(x, images_prev=prev)
+    assert a.shape == (1, cfg.n_patches, cfg.enc_dim) and (a - b).abs().max() > 1e-3
+    with pytest.raises(ValueError, match="stem_coarse"):
+        get_config("tiny").with_(stem_coarse=True)

@@ -112,6 +112,19 @@ def test_fp16_package_verifies_within_stated_tolerance(tmp_path):
     assert np.isfinite(list(report["max_abs_error"].values())).all()
 
 
+def test_coarse_stem_package_verifies(tmp_path):
+    """The coarse fused stem (pool + pad + strided conv) exports and streams like PyTorch."""
+    from abot_export.config import get_config
+    from abot_export.model import build_model
+    from abot_export.onnx_export import export_package
+
+    cfg = get_config("tiny").with_(stem_prev=True, stem_coarse=True, window=4)
+    model = build_model(cfg, seed=5, init="unit")
+    export_package(model, tmp_path / "coarse", "fp32", source={"kind": "random-init", "seed": 5, "init": "unit"})
+    report = verify_package(tmp_path / "coarse", frames=10)
+    assert report["ok"], report
+
+
 @pytest.mark.slow
 def test_export_large_random_init(tmp_path):
     """~1B parameters on this 2-core machine (minutes, ~10 GB RAM)."""
@@ -130,7 +143,7 @@ def test_shipped_default_model_verifies_against_its_checkpoint():
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[2]
-    pkg, ckpt = root / "models" / "default", root / "runs" / "edge_p45_II" / "final" / "ema.safetensors"
+    pkg, ckpt = root / "models" / "default", root / "runs" / "edge_metric_II" / "final" / "ema.safetensors"
     if not (pkg / "manifest.json").is_file():
         pytest.skip("no default model shipped")
     report = verify_package(pkg, frames=14, checkpoint=str(ckpt))
