@@ -13,7 +13,7 @@ import numpy as np
 from abot_edge import StreamingReconstructor
 from abot_edge.metrics import constant_velocity, evaluate
 from abot_edge.package import load_package
-from abot_edge.se3 import make_T, relative_steps, so3_log
+from abot_edge.se3 import compose_steps, make_T, relative_steps, so3_log
 
 from .sim import SimCamera
 
@@ -85,13 +85,6 @@ def rpe_t_parts(T_est: np.ndarray, T_gt: np.ndarray, t: np.ndarray) -> dict:
     """Where the translation error comes from: RPE_t (Sim(3), gap 1) of the
     estimate rebuilt with the true step lengths (what is left is direction
     error) and with the true step directions (length error)."""
-
-    def chain(S, T0):
-        out = [T0]
-        for step in S:
-            out.append(out[-1] @ step)
-        return np.stack(out)
-
     Sg, Se = relative_steps(T_gt), relative_steps(T_est)
     ng = np.linalg.norm(Sg[:, :3, 3], axis=1, keepdims=True)
     ne = np.linalg.norm(Se[:, :3, 3], axis=1, keepdims=True)
@@ -99,7 +92,10 @@ def rpe_t_parts(T_est: np.ndarray, T_gt: np.ndarray, t: np.ndarray) -> dict:
     true_len[:, :3, 3] = Se[:, :3, 3] / np.maximum(ne, 1e-12) * ng
     true_dir[:, :3, 3] = Sg[:, :3, 3] / np.maximum(ng, 1e-12) * ne
     score = lambda T: evaluate(t, T_gt, t, T, "sim3", deltas=(1,), max_diff=1e-6)["rpe_t"]  # noqa: E731
-    return {"true_length": score(chain(true_len, T_est[0])), "true_direction": score(chain(true_dir, T_gt[0]))}
+    return {
+        "true_length": score(compose_steps(T_est[0], true_len)),
+        "true_direction": score(compose_steps(T_gt[0], true_dir)),
+    }
 
 
 def gt_world_points(cam: SimCamera, i: int) -> np.ndarray:
@@ -137,7 +133,6 @@ def evaluate_sequence(
     T_gt = cam.poses
     t = cam.times
     pred_pts = []
-    units = "relative"
     with StreamingReconstructor(
         model_dir, pose_only=not recon_every, dense_every=max(1, recon_every), refiner=refiner
     ) as rec:

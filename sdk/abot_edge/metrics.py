@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from .errors import InputError
-from .se3 import inv_T, so3_log
+from .se3 import compose_steps, inv_T, so3_log
 
 ALIGNS = ("sim3", "se3", "none")
 
@@ -66,10 +66,7 @@ def align(T_gt: np.ndarray, T_est: np.ndarray, mode: str = "sim3") -> tuple[np.n
 def constant_velocity(T_gt: np.ndarray) -> np.ndarray:
     """Baseline trajectory: the first ground-truth step ``T_0^-1 T_1`` repeated."""
     step = inv_T(T_gt[0]) @ T_gt[1]
-    out = [np.asarray(T_gt[0], dtype=np.float64)]
-    for _ in range(len(T_gt) - 1):
-        out.append(out[-1] @ step)
-    return np.stack(out)
+    return compose_steps(T_gt[0], np.repeat(step[None], len(T_gt) - 1, axis=0))
 
 
 def _stats(e: np.ndarray) -> dict:

@@ -75,6 +75,15 @@ def relative_steps(T: np.ndarray) -> np.ndarray:
     return inv_T(T[:-1]) @ np.asarray(T[1:], dtype=np.float64)
 
 
+def compose_steps(T_first: np.ndarray, steps: np.ndarray) -> np.ndarray:
+    """Inverse of ``relative_steps``: the trajectory ``[N+1, 4, 4]`` that starts at
+    ``T_first`` and moves by ``steps [N, 4, 4]`` (each in the previous pose's frame)."""
+    out = [np.asarray(T_first, dtype=np.float64)]
+    for step in np.asarray(steps, dtype=np.float64):
+        out.append(out[-1] @ step)
+    return np.stack(out)
+
+
 def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     """``T [4, 4]``, points ``[..., 3]`` -> ``[..., 3]`` (float32 out for maps)."""
     R, t = T[:3, :3].astype(np.float32), T[:3, 3].astype(np.float32)

@@ -1,6 +1,7 @@
 import numpy as np
 from abot_edge.se3 import (
     PoseChain,
+    compose_steps,
     inv_T,
     make_T,
     quat_xyzw_to_rot,
@@ -73,3 +74,4 @@ def test_relative_steps_recompose_the_trajectory():
     assert S.shape == (20, 4, 4)
     back = PoseChain()
     np.testing.assert_allclose([back.push(s) for s in S][-1], T[-1], atol=1e-9)
+    np.testing.assert_allclose(compose_steps(T[0], S), np.stack(T), atol=1e-9)  # its inverse

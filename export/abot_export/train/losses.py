@@ -122,16 +122,14 @@ def normalise_clip(points_gt, valid, T_world_cam):
     # keep its metres (dividing by the 1e-3 floor made translation losses of ~900)
     scale = torch.where(n_valid >= 0.01 * valid[0].numel(), scale.clamp_min(1e-3), torch.ones_like(scale))
     pts = points_gt / scale[:, None, None, None, None]
-    T = T_world_cam.clone()
-    T[..., :3, 3] = T[..., :3, 3] / scale[:, None, None]
-    return pts, T, scale
+    return pts, scale_translation(T_world_cam, 1.0 / scale.to(T_world_cam.dtype)), scale
 
 
 def scale_translation(T: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
     """``T [B, ..., 4, 4]`` with its translations multiplied by ``s [B]`` (a copy; differentiable)."""
-    view = s.reshape(-1, *([1] * (T.dim() - 1)))
-    t = T[..., :3, 3:] * view
-    return torch.cat([torch.cat([T[..., :3, :3], t], -1), T[..., 3:, :]], -2)
+    out = T.clone()
+    out[..., :3, 3] = T[..., :3, 3] * s.reshape(-1, *([1] * (T.dim() - 2)))
+    return out
 
 
 def point_loss(points_pred, points_gt, valid) -> torch.Tensor:
