@@ -33,6 +33,10 @@ class ModelConfig:
     # embedding) that sees displacements up to a patch, where the fine stem
     # sees about half of one (fast motion at 15 fps)
     stem_coarse: bool = False
+    # with stem_prev: radius r of an explicit local correlation of the pair
+    # (learned half-resolution features, (2r+1)^2 displacements + their
+    # soft-argmax, pooled onto the patch grid; 0 = none). See model.CorrStem.
+    stem_corr: int = 0
     # encoder (DINOv2-style ViT with registers)
     enc_dim: int = 64
     enc_depth: int = 2
@@ -69,6 +73,8 @@ class ModelConfig:
     def __post_init__(self) -> None:
         if self.stem_coarse and not (self.stem_prev and self.patch % 2 == 0):
             raise ValueError("stem_coarse needs stem_prev=True and an even patch size")
+        if self.stem_corr and not (self.stem_prev and self.patch % 2 == 0 and self.stem_corr > 0):
+            raise ValueError("stem_corr (a radius > 0) needs stem_prev=True and an even patch size")
         if self.units not in UNITS:
             raise ValueError(f"unknown units={self.units!r}; one of {UNITS}")
         if self.img_h % self.patch or self.img_w % self.patch:
@@ -253,6 +259,8 @@ PRESETS: dict[str, ModelConfig] = {
 
 # edge + the coarse fused stem (an experiment: a wider motion reach for the same tokens)
 PRESETS["edge-coarse"] = PRESETS["edge"].with_(name="edge-coarse", stem_coarse=True)
+# + an explicit correlation of the pair: tokens that say how far the image moved
+PRESETS["edge-corr"] = PRESETS["edge-coarse"].with_(name="edge-corr", stem_corr=4)
 
 # Measured parameter counts (total, and without the refiner); tests rebuild each
 # preset on the meta device and assert these.
@@ -262,6 +270,7 @@ PARAM_COUNTS: dict[str, tuple[int, int]] = {
     "base": (338_516_511, 335_471_388),
     "edge": (3_160_351, 2_934_812),
     "edge-coarse": (3_311_007, 3_085_468),
+    "edge-corr": (3_321_759, 3_096_220),
     "large": (1_002_787_775, 998_033_180),
 }
 

@@ -39,6 +39,63 @@ def pairwise(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     return torch.cat([x, y, y - x, x * y], dim=-1)
 
 
+class CorrStem(nn.Module):
+    """Local correlation of the fused pair, pooled onto the patch grid.
+
+    A fixed random conv net (two 3x3 layers, the first strided: half
+    resolution) maps both frames to unit-length features;
+    ``corr[d](p) = <f_cur(p), f_prev(p + d)>`` for every displacement ``d``
+    in a ``(2r+1)^2`` window, averaged over each patch, plus its soft-argmax
+    (the patch's expected displacement, in units of r), is projected linearly
+    into the patch embedding. The matching that a linear patch embedding of
+    stacked frames can only approximate is here explicit, so the tokens carry
+    how far the image moved (the translation's length), not only that it
+    moved. The features are buffers, not trained: random features already
+    match (tests), and back-propagating through the (2r+1)^2 shifted products
+    made a stage-P step 4x slower on this CPU (2.1 vs 0.56 s). The projection
+    starts at zero: added to a trained model it changes nothing until trained."""
+
+    FEAT = 16
+    TEMPERATURE = 20.0  # softmax sharpness over patch-mean cosine correlations in [-1, 1]
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        r, F_ = cfg.stem_corr, self.FEAT
+        self.r, self.pool = r, cfg.patch // 2
+        # He-normal weights from the global generator (build_model seeds it); kept in the state dict
+        self.register_buffer("w1", torch.randn(F_, 3, 3, 3) * (2.0 / 27) ** 0.5)
+        self.register_buffer("w2", torch.randn(F_, F_, 3, 3) * (2.0 / (9 * F_)) ** 0.5)
+        self.proj = nn.Conv2d((2 * r + 1) ** 2 + 2, cfg.enc_dim, 1)
+        d = torch.arange(-r, r + 1, dtype=torch.float32)
+        dy, dx = torch.meshgrid(d, d, indexing="ij")
+        self.register_buffer(
+            "disp", torch.stack([dx.flatten(), dy.flatten()]).view(1, 2, -1, 1, 1) / r, persistent=False
+        )
+
+    def features(self, x: torch.Tensor) -> torch.Tensor:
+        return F.normalize(F.conv2d(F.gelu(F.conv2d(x, self.w1, stride=2, padding=1)), self.w2, padding=1), dim=1)
+
+    def forward(self, cur: torch.Tensor, prev: torch.Tensor) -> torch.Tensor:
+        """cur, prev ``[N, 3, H, W]`` (normalised) -> ``[N, C, H/patch, W/patch]``."""
+        with torch.no_grad():  # nothing below the projection learns
+            fc, fp = self.features(cur), self.features(prev)
+            r, (h, w) = self.r, fc.shape[-2:]
+            fp = F.pad(fp, (r, r, r, r))
+            corr = torch.cat(
+                [
+                    (fc * fp[:, :, r + dy : r + dy + h, r + dx : r + dx + w]).sum(1, keepdim=True)
+                    for dy in range(-r, r + 1)
+                    for dx in range(-r, r + 1)
+                ],
+                dim=1,
+            )  # [N, (2r+1)^2, h, w]
+            # per patch: the mean matching score of each displacement and its soft-argmax
+            corr = F.avg_pool2d(corr, self.pool)  # [N, (2r+1)^2, H/patch, W/patch]
+            p = torch.softmax(corr * self.TEMPERATURE, dim=1)
+            flow = (p[:, None] * self.disp).sum(2)  # [N, 2, ...]: expected displacement / r
+        return self.proj(torch.cat([corr, flow], dim=1))
+
+
 class Encoder(nn.Module):
     """DINOv2-style ViT/14 with register tokens; returns normalised patch tokens."""
 
@@ -50,6 +107,8 @@ class Encoder(nn.Module):
         self.patch_embed.proj = nn.Conv2d(6 if cfg.stem_prev else 3, C, cfg.patch, cfg.patch)
         if cfg.stem_coarse:  # on the 2x-pooled pair: kernel = 2 patches of the image, stride = 1 patch
             self.patch_embed.coarse = nn.Conv2d(6, C, cfg.patch, cfg.patch // 2)
+        if cfg.stem_corr:
+            self.patch_embed.corr = CorrStem(cfg)
         self.cls_token = nn.Parameter(torch.zeros(1, 1, C))
         self.pos_embed = nn.Parameter(torch.zeros(1, 1 + cfg.enc_pos_grid**2, C))
         self.register_tokens = nn.Parameter(torch.zeros(1, cfg.enc_registers, C))
@@ -81,6 +140,8 @@ class Encoder(nn.Module):
             s = self.cfg.patch // 2  # pad the pooled image so the coarse grid is the fine one, centred
             c = F.pad(F.avg_pool2d(x, 2), (s // 2, s - s // 2, s // 2, s - s // 2), mode="replicate")
             fine = fine + self.patch_embed.coarse(c)
+        if self.cfg.stem_corr:
+            fine = fine + self.patch_embed.corr(x[:, :3], x[:, 3:6])
         x = fine.flatten(2).transpose(1, 2)  # [N, P, C]
         x = torch.cat([self.cls_token.expand(N, -1, -1), x], dim=1) + pos  # [N, 1 + P, C]
         x = torch.cat([x[:, :1], self.register_tokens.expand(N, -1, -1), x[:, 1:]], dim=1)  # [N, 1+R+P, C]
@@ -260,6 +321,10 @@ class ABotRecon(nn.Module):
         nn.init.normal_(enc.register_tokens, std=1e-6)
         nn.init.normal_(self.register_token, std=1e-6)
         nn.init.normal_(self.camera_token, std=0.02)
+        if self.cfg.stem_corr:  # no effect until trained
+            corr = self.encoder.patch_embed.corr
+            nn.init.zeros_(corr.proj.weight)
+            nn.init.zeros_(corr.proj.bias)
         # Plain (non-residual) MLP chains get a variance-preserving He init: with
         # the ViT std 0.02 the 6 Linear layers from z to fc_rot/fc_t shrank the
         # signal ~1e-4x, so the pose came out constant and the pose loss's

@@ -443,9 +443,14 @@ def cmd_train(args) -> int:
     reinit_groups = [g for g in (args.reinit or "").split(",") if g]
     if args.stage == "P":
         return _train_motion(args, out, resume, seed_base)
-    model, info = make_model(
-        get_config(args.config), None if resume else args.init, args.init_pi3, args.seed, reinit_groups
-    )
+    if args.extend and not args.init:
+        raise AbotEdgeError("--extend needs --init CKPT (it grows a trained model into --config)")
+    try:
+        model, info = make_model(
+            get_config(args.config), None if resume else args.init, args.init_pi3, args.seed, reinit_groups, args.extend
+        )
+    except ValueError as e:
+        raise AbotEdgeError(str(e)) from None
     if resume:
         from abot_export.checkpoint import load_checkpoint
 
@@ -521,7 +526,14 @@ def _train_motion(args, out: Path, resume: bool, seed_base: int) -> int:
 
     if args.init_pi3 or args.reinit or args.adjacent_only:
         raise AbotEdgeError("--stage P takes --init CKPT at most (no --init-pi3, --reinit, --adjacent-only)")
-    model, info = make_model(get_config(args.config), None if resume else args.init, None, args.seed)
+    if args.extend and not args.init:
+        raise AbotEdgeError("--extend needs --init CKPT (it grows a trained model into --config)")
+    try:
+        model, info = make_model(
+            get_config(args.config), None if resume else args.init, None, args.seed, extend_to=args.extend
+        )
+    except ValueError as e:
+        raise AbotEdgeError(str(e)) from None
     mc = MotionConfig(
         steps=args.steps,
         lr=args.lr,
@@ -845,6 +857,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     t.add_argument(
         "--reinit", default=None, help="with --init: fresh weights for these groups (comma list of pose, refiner)"
+    )
+    t.add_argument(
+        "--extend",
+        action="store_true",
+        help="with --init: grow the checkpoint into --config (a preset that adds modules, e.g. edge-coarse -> "
+        "edge-corr); its tensors carry over, the new ones start at an init that changes nothing",
     )
     t.set_defaults(fn=cmd_train)
 

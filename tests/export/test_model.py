@@ -218,9 +218,9 @@ def test_so3_helpers():
     assert (svd_orthogonalize(R.reshape(50, 9) * 3.0) - R).abs().max() < 1e-9
 
 
-@pytest.mark.parametrize("coarse", [False, True], ids=["fine", "coarse"])
-def test_early_fusion_stem_streaming_equals_sequence(coarse):
-    cfg = get_config("tiny").with_(stem_prev=True, stem_coarse=coarse, window=4)
+@pytest.mark.parametrize("coarse,corr", [(False, 0), (True, 0), (True, 2)], ids=["fine", "coarse", "corr"])
+def test_early_fusion_stem_streaming_equals_sequence(coarse, corr):
+    cfg = get_config("tiny").with_(stem_prev=True, stem_coarse=coarse, stem_corr=corr, window=4)
     model = build_model(cfg, seed=2, init="unit")
     imgs = _clip(cfg, 9, seed=6)
     with torch.no_grad():
@@ -273,3 +273,51 @@ def test_coarse_stem_is_live_on_the_fine_grid():
     assert a.shape == (1, cfg.n_patches, cfg.enc_dim) and (a - b).abs().max() > 1e-3
     with pytest.raises(ValueError, match="stem_coarse"):
         get_config("tiny").with_(stem_coarse=True)
+
+
+def test_corr_stem_finds_a_known_shift():
+    """At its random training init the correlation stem already matches: a
+    pair shifted by (4, 2) px peaks at that displacement in (nearly) every
+    patch, and its soft-argmax flow points the same way."""
+    import torch.nn.functional as F
+
+    cfg = get_config("tiny").with_(stem_prev=True, stem_corr=3)
+    stem = build_model(cfg, seed=0).encoder.patch_embed.corr
+    g = torch.Generator().manual_seed(0)
+    tex = F.avg_pool2d(torch.randn(1, 3, 140, 240, generator=g), 3, 1, 1)  # matchable detail
+    H, W = cfg.img_h, cfg.img_w
+    prev, cur = tex[:, :, :H, :W], tex[:, :, 2 : 2 + H, 4 : 4 + W]  # cur(p) = prev(p + (4, 2))
+    captured = {}
+    stem.proj.register_forward_hook(lambda m, i, o: captured.update(x=i[0]))
+    with torch.no_grad():
+        stem(cur, prev)
+    x = captured["x"][0]  # [(2r+1)^2 + 2, gh, gw]
+    r, n = 3, 7
+    corr, flow = x[: n * n, 1:-1, 1:-1], x[n * n :, 1:-1, 1:-1]  # interior patches (no padding in view)
+    want = (1 + r) * n + (2 + r)  # dy = 1, dx = 2 at half resolution
+    assert (corr.argmax(0) == want).float().mean() > 0.9
+    assert (flow[0] > 0.4).all() and (flow[1] > 0.15).all() and (flow[1] < flow[0]).all()
+    # no match -> no peak: an unrelated frame spreads the soft-argmax toward zero
+    with torch.no_grad():
+        stem(cur, torch.randn(1, 3, H, W, generator=g))
+    assert captured["x"][0, n * n :].abs().mean() < 0.5 * flow.abs().mean()
+
+
+def test_extend_grows_a_checkpoint_without_changing_it(tmp_path):
+    """edge-coarse -> edge-corr style growth: same outputs until trained; units carry over."""
+    from abot_export.checkpoint import save_checkpoint
+    from abot_export.train.trainer import make_model
+
+    base = get_config("tiny").with_(stem_prev=True, stem_coarse=True, window=4, units="metric")
+    model = build_model(base, seed=3)
+    save_checkpoint(model, tmp_path / "m.safetensors")
+    grown_cfg = base.with_(stem_corr=2, units="relative")
+    grown, info = make_model(grown_cfg, str(tmp_path / "m.safetensors"), None, 0, extend_to=True)
+    assert grown.cfg.stem_corr == 2 and grown.cfg.units == "metric"
+    assert info["extended"]["new_tensors"] and all(".corr." in k for k in info["extended"]["new_tensors"])
+    imgs = _clip(base, 4, seed=1)
+    with torch.no_grad():
+        a, b = model.forward_sequence(imgs), grown.forward_sequence(imgs)
+    assert torch.equal(a["T_prev_cur"], b["T_prev_cur"]) and torch.equal(a["points"], b["points"])
+    with pytest.raises(ValueError, match="does not extend"):  # dropping a module is not growth
+        make_model(base.with_(stem_coarse=False), str(tmp_path / "m.safetensors"), None, 0, extend_to=True)

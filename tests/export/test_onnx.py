@@ -112,13 +112,15 @@ def test_fp16_package_verifies_within_stated_tolerance(tmp_path):
     assert np.isfinite(list(report["max_abs_error"].values())).all()
 
 
-def test_coarse_stem_package_verifies(tmp_path):
-    """The coarse fused stem (pool + pad + strided conv) exports and streams like PyTorch."""
+@pytest.mark.parametrize("corr", [0, 2], ids=["coarse", "coarse+corr"])
+def test_coarse_stem_package_verifies(tmp_path, corr):
+    """The coarse fused stem (pool + pad + strided conv) and the correlation
+    stem (shifted slices, softmax) export and stream like PyTorch."""
     from abot_export.config import get_config
     from abot_export.model import build_model
     from abot_export.onnx_export import export_package
 
-    cfg = get_config("tiny").with_(stem_prev=True, stem_coarse=True, window=4)
+    cfg = get_config("tiny").with_(stem_prev=True, stem_coarse=True, stem_corr=corr, window=4)
     model = build_model(cfg, seed=5, init="unit")
     export_package(model, tmp_path / "coarse", "fp32", source={"kind": "random-init", "seed": 5, "init": "unit"})
     report = verify_package(tmp_path / "coarse", frames=10)

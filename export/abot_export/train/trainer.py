@@ -317,12 +317,41 @@ def reinit(model: ABotRecon, groups: list[str], seed: int) -> list[str]:
     return names
 
 
+def extend(model: ABotRecon, cfg: ModelConfig, seed: int) -> tuple[ABotRecon, list[str]]:
+    """``model``'s weights in a model of ``cfg`` that adds modules to it (e.g. a
+    new stem, ``edge-coarse`` -> ``edge-corr``): every tensor of ``model``
+    carries over with its shape, the added ones keep ``cfg``'s training init
+    (built so that they change nothing until trained). Units carry over."""
+    cfg = cfg.with_(units=model.cfg.units)
+    grown = build_model(cfg, seed=seed)
+    old, new = model.state_dict(), grown.state_dict()
+    lost = sorted(set(old) - set(new))
+    bad = [k for k in old if k in new and old[k].shape != new[k].shape]
+    if lost or bad:
+        raise ValueError(
+            f"config {cfg.name!r} does not extend {model.cfg.name!r}: "
+            f"tensors it lacks {lost[:5]}, of other shapes {bad[:5]}"
+        )
+    grown.load_state_dict({**new, **old})
+    return grown, sorted(set(new) - set(old))
+
+
 def make_model(
-    cfg: ModelConfig, init: str | None, init_pi3: str | None, seed: int, reinit_groups: list[str] | None = None
+    cfg: ModelConfig,
+    init: str | None,
+    init_pi3: str | None,
+    seed: int,
+    reinit_groups: list[str] | None = None,
+    extend_to: bool = False,
 ) -> tuple[ABotRecon, dict]:
+    """The model to train: ``cfg`` from scratch (or Pi3 weights), or the
+    ``init`` checkpoint (its own config; with ``extend_to``, grown to ``cfg``)."""
     if init:
         p = Path(init)
         model, extra = load_checkpoint(p / "ema.safetensors" if p.is_dir() else p)
+        if extend_to and cfg != model.cfg.with_(units=cfg.units):
+            model, added = extend(model, cfg, seed)
+            extra["extended"] = {"to": cfg.name, "new_tensors": added}
         if reinit_groups:
             extra["reinit"] = {"groups": reinit_groups, "tensors": len(reinit(model, reinit_groups, seed))}
         return model, {"init": str(init), **extra}
