@@ -176,6 +176,10 @@ def _path_clear(path_xy: np.ndarray, lo, hi, margin: float) -> bool:
     return not inside.all(1).any()
 
 
+CITY_HALF = 60.0  # the street scene's half-size (m) for paths that fit
+VIEW_AHEAD = 25.0  # scene kept around a path (m): no view runs off the world's edge
+
+
 def build_scene(name: str, seed: int, path_xy: np.ndarray | None = None) -> Scene:
     rng = np.random.default_rng(seed)
     kinds = ["brick", "tile", "asphalt", "grass", "poster", "plain"]
@@ -200,7 +204,9 @@ def build_scene(name: str, seed: int, path_xy: np.ndarray | None = None) -> Scen
                 quads += box_quads(blo, bhi, pick(str(rng.choice(["poster", "plain", "brick"]))))
         return Scene(name, quads, textures, None, (lo + [1.0, 1.0, 0.3], hi - [1.0, 1.0, 0.6]))
     if name in ("street", "loop"):
-        S = 60.0
+        # the city grows (whole blocks) so that a long path keeps VIEW_AHEAD m of city around it
+        reach = 0.0 if path_xy is None else float(np.abs(path_xy).max()) + VIEW_AHEAD
+        S = CITY_HALF + 20.0 * np.ceil(max(0.0, reach - CITY_HALF) / 20.0)
         lo, hi = np.array([-S, -S, 0.0]), np.array([S, S, 0.0])
         quads += tile(_quad(lo, [2 * S, 0, 0], [0, 2 * S, 0], pick("asphalt")), 24.0)
         # city blocks on a grid: streets along x = k*20 and y = k*20
@@ -215,7 +221,8 @@ def build_scene(name: str, seed: int, path_xy: np.ndarray | None = None) -> Scen
                         quads += box_quads(blo, bhi, pick(str(rng.choice(["brick", "poster", "plain"]))))
         return Scene(name, quads, textures, (0.6, 0.75, 0.95), (lo + 5, hi - 5), revisits=name == "loop")
     if name == "field":
-        S = 40.0
+        reach = 0.0 if path_xy is None else float(np.abs(path_xy).max()) + VIEW_AHEAD
+        S = max(40.0, np.ceil(reach))
         lo, hi = np.array([-S, -S, 0.0]), np.array([S, S, 0.0])
         quads += tile(_quad(lo, [2 * S, 0, 0], [0, 2 * S, 0], pick("grass")), 16.0)
         for _ in range(70):
@@ -314,6 +321,13 @@ def make_trajectory(kind: str, n: int, fps: float, seed: int, scene_name: str, s
         step = np.stack([np.cos(heading), np.sin(heading), np.zeros(n)], 1) * speed / fps
         start = np.array([-1.0 + 20 * rng.integers(-2, 2), 20 * rng.integers(-2, 2) - 2.0, 1.6])
         pos = start + np.cumsum(step, 0)
+        if scene_name in ("street", "loop"):
+            # keep the drive inside the city: centre it along its street, about the drawn start
+            # as far as the length allows (a drive that left the 120-m city drove into the void
+            # at the world's edge, seen as sky: nothing to measure the speed on)
+            ax = int(abs(np.cos(heading[0])) < 0.5)  # 0: along x, 1: along y
+            room = max(0.0, CITY_HALF - VIEW_AHEAD - 0.5 * np.ptp(pos[:, ax]))
+            pos[:, ax] += float(np.clip(start[ax], -room, room)) - pos[:, ax].mean()
         return _poses_from_path(pos, pitch=_smooth_noise(rng, n, 0.01, 5)), t
     if kind == "handheld":
         pos, head = _walk(rng, n, fps, rng.uniform(0.5, 1.2), scene_name, 0.03)

@@ -833,8 +833,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument(
         "--mix",
         default="synthetic",
-        choices=["synthetic", "with-real"],
-        help="simulated trajectories: synthetic walks/drives/orbits, or + recorded ones (TUM fr1/xyz, EuRoC V1_02)",
+        choices=["synthetic", "with-real", "drives"],
+        help="simulated trajectories: synthetic walks/drives/orbits, + recorded ones (TUM fr1/xyz, EuRoC V1_02), "
+        "or street drives only",
     )
     t.add_argument(
         "--units",

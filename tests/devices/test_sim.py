@@ -103,3 +103,20 @@ def test_real_trajectory_stretches_and_the_held_out_one_stays_out(shared_dir):
     held = {t.split("@")[0] for _, t in HELDOUT if t.startswith("real:")}
     for mix in MIXES.values():
         assert not held & {t.split("@")[0] for _, t in mix}
+
+
+@pytest.mark.parametrize("n,fps,seed", [(150, 15, 1_000_000), (150, 15, 1_000_001), (600, 15, 7), (240, 30, 5)])
+def test_a_drive_never_looks_past_the_edge_of_the_world(n, fps, seed):
+    """A drive stays on its street and inside the city (which grows for long
+    drives): every frame sees scene structure ahead, not the void beyond the
+    world's edge (the held-out drives used to spend their last seconds there)."""
+    from abot_devices.sim import VIEW_AHEAD
+
+    cam = SimCamera("street", "drive", n_frames=n, fps=fps, seed=seed, width=112, height=63)
+    p = cam.poses[:, :2, 3]
+    lateral = p[:, int(np.ptp(p[:, 0]) > np.ptp(p[:, 1]))]  # the coordinate across the street
+    assert np.ptp(lateral) < 1e-6  # one street, driven straight
+    half = max(abs(q.P0[:2]).max() for q in cam.scene.quads)  # the ground's extent
+    assert np.abs(p).max() + VIEW_AHEAD <= half + 1e-6
+    for i in range(0, n, n // 10):
+        assert (cam.frame_with_gt(i)["depth"] > 0).mean() > 0.6, i  # mostly structure, little sky

@@ -111,7 +111,9 @@ TRAIN_MIX_REAL = TRAIN_MIX + (
     ("room", "real:euroc_v102@*"),
     ("field", "real:fr1_xyz@*"),
 )
-MIXES = {"synthetic": TRAIN_MIX, "with-real": TRAIN_MIX_REAL}
+# street drives only: a curriculum / probe for the driving case
+TRAIN_MIX_DRIVES = (("street", "drive"),)
+MIXES = {"synthetic": TRAIN_MIX, "with-real": TRAIN_MIX_REAL, "drives": TRAIN_MIX_DRIVES}
 
 
 class SimClips:
