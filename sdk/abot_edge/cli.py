@@ -833,9 +833,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument(
         "--mix",
         default="synthetic",
-        choices=["synthetic", "with-real", "drives"],
+        choices=["synthetic", "with-real", "drives", "drive-heavy"],
         help="simulated trajectories: synthetic walks/drives/orbits, + recorded ones (TUM fr1/xyz, EuRoC V1_02), "
-        "or street drives only",
+        "street drives only, or synthetic with 3x the drives",
     )
     t.add_argument(
         "--units",

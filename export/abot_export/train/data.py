@@ -111,9 +111,16 @@ TRAIN_MIX_REAL = TRAIN_MIX + (
     ("room", "real:euroc_v102@*"),
     ("field", "real:fr1_xyz@*"),
 )
-# street drives only: a curriculum / probe for the driving case
+# street drives only: a curriculum / probe for the driving case; and the
+# synthetic mix with three times its drives (a third of the clips)
 TRAIN_MIX_DRIVES = (("street", "drive"),)
-MIXES = {"synthetic": TRAIN_MIX, "with-real": TRAIN_MIX_REAL, "drives": TRAIN_MIX_DRIVES}
+TRAIN_MIX_DRIVE_HEAVY = TRAIN_MIX + 2 * TRAIN_MIX_DRIVES
+MIXES = {
+    "synthetic": TRAIN_MIX,
+    "with-real": TRAIN_MIX_REAL,
+    "drives": TRAIN_MIX_DRIVES,
+    "drive-heavy": TRAIN_MIX_DRIVE_HEAVY,
+}
 
 
 class SimClips:
