@@ -185,7 +185,7 @@ def test_own_checkpoint_round_trip(tmp_path, tiny):
 
 
 def test_config_presets_and_errors():
-    assert set(PRESETS) == {"tiny", "small", "base", "edge", "edge-coarse", "large"}
+    assert set(PRESETS) == {"tiny", "small", "base", "edge", "edge-coarse", "edge-corr", "large"}
     assert ModelConfig.from_dict(PRESETS["small"].to_dict()) == PRESETS["small"]
     with pytest.raises(ValueError, match="unknown config"):
         get_config("huge")

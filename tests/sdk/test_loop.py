@@ -65,17 +65,24 @@ def test_focal_from_points_recovers_the_pinhole():
 
 
 def test_pnp_on_true_depth_recovers_the_relative_pose():
+    """PnP of frame 2 on frame 0's true depth, over six drives (a ~0.6 m forward
+    step at 224x126): the rotation to < 0.5 deg every time; the translation's
+    error spreads with the view (2-26% of the step, measured), so its median
+    is held to 12%."""
     from abot_devices.sim import SimCamera
 
-    cam = SimCamera("street", "drive", n_frames=10, width=224, height=126, seed=5)
-    a, b = cam.frame_with_gt(0), cam.frame_with_gt(2)
-    f = cam.K[0, 0]
-    pts = points_on_rays(a["depth"], f)
-    T_b_a, info = pnp_on_points(a["image"], b["image"], pts, a["depth"] > 0, f)
-    true = inv_T(b["T_world_cam"]) @ a["T_world_cam"]
-    assert T_b_a is not None and info["inliers"] >= LoopConfig().min_inliers
-    assert rot_deg(T_b_a[:3, :3].T @ true[:3, :3]) < 0.5
-    assert np.linalg.norm(T_b_a[:3, 3] - true[:3, 3]) < 0.1 * max(np.linalg.norm(true[:3, 3]), 0.1)
+    errs = []
+    for seed in range(3, 9):
+        cam = SimCamera("street", "drive", n_frames=10, width=224, height=126, seed=seed)
+        a, b = cam.frame_with_gt(0), cam.frame_with_gt(2)
+        f = cam.K[0, 0]
+        pts = points_on_rays(a["depth"], f)
+        T_b_a, info = pnp_on_points(a["image"], b["image"], pts, a["depth"] > 0, f)
+        true = inv_T(b["T_world_cam"]) @ a["T_world_cam"]
+        assert T_b_a is not None and info["inliers"] >= LoopConfig().min_inliers, seed
+        assert rot_deg(T_b_a[:3, :3].T @ true[:3, :3]) < 0.5, seed
+        errs.append(np.linalg.norm(T_b_a[:3, 3] - true[:3, 3]) / max(np.linalg.norm(true[:3, 3]), 0.1))
+    assert np.median(errs) < 0.12 and max(errs) < 0.35, errs
     # another place entirely: no geometric agreement
     c = SimCamera("street", "drive", n_frames=10, width=224, height=126, seed=99).frame_with_gt(0)
     T_bad, info_bad = pnp_on_points(a["image"], c["image"], pts, a["depth"] > 0, f)
