@@ -182,6 +182,8 @@ VIEW_AHEAD = 25.0  # scene kept around a path (m): no view runs off the world's 
 
 def build_scene(name: str, seed: int, path_xy: np.ndarray | None = None) -> Scene:
     rng = np.random.default_rng(seed)
+    # outdoor worlds grow so that a long path keeps VIEW_AHEAD m of scene around it
+    reach = 0.0 if path_xy is None else float(np.abs(path_xy).max()) + VIEW_AHEAD
     kinds = ["brick", "tile", "asphalt", "grass", "poster", "plain"]
     textures = [make_texture(rng, k) for k in kinds for _ in range(2)]
     tid = {k: [2 * i, 2 * i + 1] for i, k in enumerate(kinds)}
@@ -204,9 +206,7 @@ def build_scene(name: str, seed: int, path_xy: np.ndarray | None = None) -> Scen
                 quads += box_quads(blo, bhi, pick(str(rng.choice(["poster", "plain", "brick"]))))
         return Scene(name, quads, textures, None, (lo + [1.0, 1.0, 0.3], hi - [1.0, 1.0, 0.6]))
     if name in ("street", "loop"):
-        # the city grows (whole blocks) so that a long path keeps VIEW_AHEAD m of city around it
-        reach = 0.0 if path_xy is None else float(np.abs(path_xy).max()) + VIEW_AHEAD
-        S = CITY_HALF + 20.0 * np.ceil(max(0.0, reach - CITY_HALF) / 20.0)
+        S = CITY_HALF + 20.0 * np.ceil(max(0.0, reach - CITY_HALF) / 20.0)  # whole blocks
         lo, hi = np.array([-S, -S, 0.0]), np.array([S, S, 0.0])
         quads += tile(_quad(lo, [2 * S, 0, 0], [0, 2 * S, 0], pick("asphalt")), 24.0)
         # city blocks on a grid: streets along x = k*20 and y = k*20
@@ -221,7 +221,6 @@ def build_scene(name: str, seed: int, path_xy: np.ndarray | None = None) -> Scen
                         quads += box_quads(blo, bhi, pick(str(rng.choice(["brick", "poster", "plain"]))))
         return Scene(name, quads, textures, (0.6, 0.75, 0.95), (lo + 5, hi - 5), revisits=name == "loop")
     if name == "field":
-        reach = 0.0 if path_xy is None else float(np.abs(path_xy).max()) + VIEW_AHEAD
         S = max(40.0, np.ceil(reach))
         lo, hi = np.array([-S, -S, 0.0]), np.array([S, S, 0.0])
         quads += tile(_quad(lo, [2 * S, 0, 0], [0, 2 * S, 0], pick("grass")), 16.0)

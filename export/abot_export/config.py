@@ -34,7 +34,7 @@ class ModelConfig:
     # sees about half of one (fast motion at 15 fps)
     stem_coarse: bool = False
     # with stem_prev: radius r of an explicit local correlation of the pair
-    # (learned half-resolution features, (2r+1)^2 displacements + their
+    # (fixed random half-resolution features, (2r+1)^2 displacements + their
     # soft-argmax, pooled onto the patch grid; 0 = none). See model.CorrStem.
     stem_corr: int = 0
     # encoder (DINOv2-style ViT with registers)

@@ -52,7 +52,7 @@ class CorrStem(nn.Module):
     how far the image moved (the translation's length), not only that it
     moved. The features are buffers, not trained: random features already
     match (tests), and back-propagating through the (2r+1)^2 shifted products
-    made a stage-P step 4x slower on this CPU (2.1 vs 0.56 s). The projection
+    made a stage-P step 2.1 s instead of 1.45 s on this CPU. The projection
     starts at zero: added to a trained model it changes nothing until trained."""
 
     FEAT = 16

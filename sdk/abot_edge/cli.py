@@ -425,9 +425,8 @@ def cmd_demo(args) -> int:
 def cmd_train(args) -> int:
     _need_export()
     import torch
-    from abot_export.config import get_config
     from abot_export.train.data import MIXES, SimClips
-    from abot_export.train.trainer import TrainConfig, fit, make_model
+    from abot_export.train.trainer import TrainConfig, fit
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -441,16 +440,11 @@ def cmd_train(args) -> int:
     if args.reinit and not args.init:
         raise AbotEdgeError("--reinit needs --init CKPT (it re-initialises part of a trained model)")
     reinit_groups = [g for g in (args.reinit or "").split(",") if g]
-    if args.stage == "P":
-        return _train_motion(args, out, resume, seed_base)
     if args.extend and not args.init:
         raise AbotEdgeError("--extend needs --init CKPT (it grows a trained model into --config)")
-    try:
-        model, info = make_model(
-            get_config(args.config), None if resume else args.init, args.init_pi3, args.seed, reinit_groups, args.extend
-        )
-    except ValueError as e:
-        raise AbotEdgeError(str(e)) from None
+    if args.stage == "P":
+        return _train_motion(args, out, resume, seed_base)
+    model, info = _train_model(args, resume, args.init_pi3, reinit_groups)
     if resume:
         from abot_export.checkpoint import load_checkpoint
 
@@ -517,23 +511,28 @@ def _interval(spec: str) -> tuple[int, int]:
     return a, b
 
 
-def _train_motion(args, out: Path, resume: bool, seed_base: int) -> int:
-    """``train --stage P``: motion pretraining of the early-fusion encoder (see abot_export.train.motion)."""
+def _train_model(args, resume: bool, init_pi3, reinit_groups):
+    """The model ``train`` starts from (``--init`` unless resuming), with
+    ``--extend`` / ``--reinit`` applied; a checkpoint that does not fit is a clear error."""
     from abot_export.config import get_config
-    from abot_export.train.data import SimClips
-    from abot_export.train.motion import MotionConfig, fit_motion
     from abot_export.train.trainer import make_model
 
-    if args.init_pi3 or args.reinit or args.adjacent_only:
-        raise AbotEdgeError("--stage P takes --init CKPT at most (no --init-pi3, --reinit, --adjacent-only)")
-    if args.extend and not args.init:
-        raise AbotEdgeError("--extend needs --init CKPT (it grows a trained model into --config)")
     try:
-        model, info = make_model(
-            get_config(args.config), None if resume else args.init, None, args.seed, extend_to=args.extend
+        return make_model(
+            get_config(args.config), None if resume else args.init, init_pi3, args.seed, reinit_groups, args.extend
         )
     except ValueError as e:
         raise AbotEdgeError(str(e)) from None
+
+
+def _train_motion(args, out: Path, resume: bool, seed_base: int) -> int:
+    """``train --stage P``: motion pretraining of the early-fusion encoder (see abot_export.train.motion)."""
+    from abot_export.train.data import SimClips
+    from abot_export.train.motion import MotionConfig, fit_motion
+
+    if args.init_pi3 or args.reinit or args.adjacent_only:
+        raise AbotEdgeError("--stage P takes --init CKPT at most (no --init-pi3, --reinit, --adjacent-only)")
+    model, info = _train_model(args, resume, None, None)
     mc = MotionConfig(
         steps=args.steps,
         lr=args.lr,
