@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import os
@@ -66,6 +67,20 @@ def _sigterm_to_interrupt() -> None:
         raise KeyboardInterrupt(f"signal {signum}")
 
     signal.signal(signal.SIGTERM, handler)
+
+
+@contextlib.contextmanager
+def _whole_frame():
+    """Hold Ctrl-C / SIGTERM while one frame's trajectory lines are written:
+    the signal is delivered right after, so no file ends on half a frame and
+    the summary's count matches the files (a SIGTERM between the TUM line and
+    the count once made them differ by one)."""
+    sigs = {signal.SIGINT, signal.SIGTERM}
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, sigs)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
 def run_stream(args) -> dict:
@@ -139,9 +154,11 @@ def run_stream(args) -> dict:
                 except InputError as e:
                     log.warning("frame %d skipped: %s", frame.index, e)
                     continue
-                traj.write(res.T_world_cam, res.timestamp)
-                if gt_writer is not None:
-                    gt_writer.write(source.gt(frame.index)["T_world_cam"], res.timestamp)
+                gt_T = source.gt(frame.index)["T_world_cam"] if gt_writer is not None else None
+                with _whole_frame():
+                    traj.write(res.T_world_cam, res.timestamp)
+                    if gt_writer is not None:
+                        gt_writer.write(gt_T, res.timestamp)
                 if sink is not None:
                     sink.put(res, None if res.conf is None else float(res.conf.mean()))
                 if rerun is not None:
@@ -184,7 +201,7 @@ def run_stream(args) -> dict:
             "units": rec.package.units,
             "provider": args.provider,
             "pose_only": args.pose_only,
-            "frames": rec.stats["frames"],
+            "frames": traj.n,  # written to the trajectory files (a frame interrupted mid-step is not)
             "skipped": rec.stats["skipped"],
             "source_stats": getattr(source, "stats", {}),
             "fps": rec.stats["frames"] / elapsed if elapsed > 0 else 0.0,
