@@ -442,7 +442,7 @@ def cmd_demo(args) -> int:
 def cmd_train(args) -> int:
     _need_export()
     import torch
-    from abot_export.train.data import MIXES, SimClips
+    from abot_export.train.data import make_clips
     from abot_export.train.trainer import TrainConfig, fit
 
     if args.threads:
@@ -492,11 +492,11 @@ def cmd_train(args) -> int:
         import torch.distributed as dist
 
         dist.init_process_group("nccl" if args.device == "cuda" else "gloo")
-    data = SimClips(
+    data = make_clips(
+        args.mix,
         model.cfg.img_w,
         model.cfg.img_h,
         tc.clip_len,
-        mix=MIXES[args.mix],
         seed_base=seed_base,
         interval=_interval(args.interval),
         fps=args.sim_fps,
@@ -849,9 +849,10 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument(
         "--mix",
         default="synthetic",
-        choices=["synthetic", "with-real", "drives", "drive-heavy"],
+        choices=["synthetic", "with-real", "drives", "drive-heavy", "drive-paired"],
         help="simulated trajectories: synthetic walks/drives/orbits, + recorded ones (TUM fr1/xyz, EuRoC V1_02), "
-        "street drives only, or synthetic with 3x the drives",
+        "street drives only, synthetic with 3x the drives, or a street drive and a synthetic clip in turn "
+        "(with --batch 2: one of each in every step)",
     )
     t.add_argument(
         "--units",

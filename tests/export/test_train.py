@@ -11,7 +11,7 @@ from abot_export.config import get_config
 from abot_export.geometry import make_T, so3_exp
 from abot_export.model import build_model
 from abot_export.train import losses as L
-from abot_export.train.data import SimClips, collate, sample_clip
+from abot_export.train.data import MIXES, STREAMS, SimClips, collate, make_clips, sample_clip
 from abot_export.train.trainer import TrainConfig, Trainer, trainable
 
 CFG = get_config("tiny").with_(window=4)
@@ -94,6 +94,23 @@ def test_samplers():
 def clips():
     data = SimClips(CFG.img_w, CFG.img_h, clip_len=5, seed_base=50, seqs_live=2, frames_per_seq=40)
     return [data.next_clip() for _ in range(2)]
+
+
+def test_drive_paired_mix_alternates_its_streams_and_resumes_the_same_clips():
+    kw = dict(seed_base=70, seqs_live=1, frames_per_seq=12)
+    data = make_clips("drive-paired", 56, 32, 3, **kw)
+    first = [data.next_clip() for _ in range(3)]
+    # clip n from stream n mod 2: a drive, then a clip of the synthetic mix
+    assert [s.mix for s in data.streams] == [MIXES[m] for m in STREAMS["drive-paired"]]
+    assert [s.k for s in data.streams] == [1, 1] and data.streams[0].mix == (("street", "drive"),)
+    st = data.state()
+    want = [data.next_clip()["images"] for _ in range(3)]
+    again = make_clips("drive-paired", 56, 32, 3, **kw)
+    again.load_state(st)
+    assert all(torch.equal(a["images"], w) for a, w in zip([again.next_clip() for _ in range(3)], want))
+    assert not torch.equal(first[0]["images"], first[1]["images"])
+    with pytest.raises(ValueError, match="unknown mix"):
+        make_clips("drivez", 56, 32, 3)
 
 
 def test_one_step_decreases_loss_on_fixed_batch(tmp_path, clips):

@@ -121,6 +121,11 @@ MIXES = {
     "drives": TRAIN_MIX_DRIVES,
     "drive-heavy": TRAIN_MIX_DRIVE_HEAVY,
 }
+# mixes drawn as interleaved streams: with --batch 2, every step holds one
+# clip of each (a drive and a clip of the synthetic mix), so the gradient
+# never trades the drives against the rest from one step to the next
+STREAMS = {"drive-paired": ("drives", "synthetic")}
+STREAM_SEED_STRIDE = 50_000  # stream i draws seeds seed_base + i * stride + k
 
 
 class SimClips:
@@ -191,6 +196,49 @@ class SimClips:
         mode = str(self.rng.choice(["adaptive", "foldback"]))
         idx = sample_clip(len(seq), self.clip_len, mode, self.interval, self.rng)
         return collate([seq.frame(i) for i in idx])
+
+
+class Interleaved:
+    """Round-robin over several clip streams (``SimClips``): clip n comes from
+    stream n mod len(streams); its state holds every stream's, so a resumed
+    run continues the same clips."""
+
+    def __init__(self, streams: list):
+        if not streams:
+            raise ValueError("Interleaved needs at least one stream")
+        self.streams, self.i = list(streams), 0
+
+    def next_clip(self) -> dict[str, torch.Tensor]:
+        s = self.streams[self.i % len(self.streams)]
+        self.i += 1
+        return s.next_clip()
+
+    def state(self) -> dict:
+        return {"i": self.i, "streams": [s.state() for s in self.streams]}
+
+    def load_state(self, st: dict) -> None:
+        if len(st["streams"]) != len(self.streams):
+            raise ValueError(f"saved data state has {len(st['streams'])} streams, this run {len(self.streams)}")
+        self.i = st["i"]
+        for s, ss in zip(self.streams, st["streams"]):
+            s.load_state(ss)
+
+
+def make_clips(mix: str, width: int, height: int, clip_len: int, seed_base: int = 0, **kw):
+    """The training clip source of ``--mix``: one ``SimClips`` over a mix of
+    MIXES, or an ``Interleaved`` set of them for a mix of STREAMS."""
+    if mix in STREAMS:
+        rng_seed = kw.pop("rng_seed", 0)
+        return Interleaved(
+            [
+                SimClips(width, height, clip_len, mix=MIXES[m], seed_base=seed_base + i * STREAM_SEED_STRIDE,
+                         rng_seed=rng_seed + i, **kw)
+                for i, m in enumerate(STREAMS[mix])
+            ]
+        )
+    if mix not in MIXES:
+        raise ValueError(f"unknown mix {mix!r}: one of {sorted(MIXES) + sorted(STREAMS)}")
+    return SimClips(width, height, clip_len, mix=MIXES[mix], seed_base=seed_base, **kw)
 
 
 def collate(frames: list[dict]) -> dict[str, torch.Tensor]:
