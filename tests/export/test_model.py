@@ -301,6 +301,20 @@ def test_corr_stem_finds_a_known_shift():
     with torch.no_grad():
         stem(cur, torch.randn(1, 3, H, W, generator=g))
     assert captured["x"][0, n * n :].abs().mean() < 0.5 * flow.abs().mean()
+    # the row-band matmul + gather is the definition: shifted products summed over channels
+    with torch.no_grad():
+        stem(cur, prev)
+        fc, fp = stem.features(cur), F.pad(stem.features(prev), (r, r, r, r))
+        h, w = fc.shape[-2:]
+        direct = torch.cat(
+            [
+                (fc * fp[:, :, r + dy : r + dy + h, r + dx : r + dx + w]).sum(1, keepdim=True)
+                for dy in range(-r, r + 1)
+                for dx in range(-r, r + 1)
+            ],
+            1,
+        )
+    assert torch.allclose(captured["x"][:, : n * n], F.avg_pool2d(direct, cfg.patch // 2), atol=1e-6)
 
 
 def test_extend_grows_a_checkpoint_without_changing_it(tmp_path):
