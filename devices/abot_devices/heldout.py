@@ -98,15 +98,37 @@ def rpe_t_parts(T_est: np.ndarray, T_gt: np.ndarray, t: np.ndarray) -> dict:
     }
 
 
-def gt_world_points(cam: SimCamera, i: int) -> np.ndarray:
-    """Ground-truth world points of frame i's pixels ``[H, W, 3]`` (NaN where no surface)."""
+def gt_cam_points(cam: SimCamera, i: int) -> tuple[np.ndarray, np.ndarray]:
+    """Ground-truth points of frame i's pixels in its camera frame ``[H, W, 3]``
+    (NaN where no surface) and the camera's pose."""
     f = cam.frame_with_gt(i)
     H, W = f["depth"].shape
     u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
     X = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(cam.K).T * f["depth"][..., None]
-    Xw = X @ f["T_world_cam"][:3, :3].T + f["T_world_cam"][:3, 3]
-    Xw[f["depth"] <= 0] = np.nan
-    return Xw
+    X[f["depth"] <= 0] = np.nan
+    return X, f["T_world_cam"]
+
+
+def gt_world_points(cam: SimCamera, i: int) -> np.ndarray:
+    """Ground-truth world points of frame i's pixels ``[H, W, 3]`` (NaN where no surface)."""
+    X, T = gt_cam_points(cam, i)
+    return X @ T[:3, :3].T + T[:3, 3]
+
+
+def conf_ranking(rel_err: np.ndarray, conf: np.ndarray, fractions=(0.25, 0.5)) -> dict:
+    """How well the confidence ranks pixels by their point error: the mean
+    relative error of all pixels, of the most confident fraction, and of the
+    best fraction by the true error (the oracle). A confidence that knows
+    nothing gives ``top ~ all``; a perfect one ``top = oracle``. Pixels with
+    no true surface (sky) count as error 1 (a point there is wrong)."""
+    e, c = np.asarray(rel_err, np.float64).ravel(), np.asarray(conf, np.float64).ravel()
+    order, best = np.argsort(-c, kind="stable"), np.sort(e)
+    out = {"all": float(e.mean())}
+    for f in fractions:
+        n = max(1, int(round(f * len(e))))
+        out[f"top{int(100 * f)}"] = float(e[order[:n]].mean())
+        out[f"oracle{int(100 * f)}"] = float(best[:n].mean())
+    return out
 
 
 def evaluate_sequence(
@@ -141,7 +163,7 @@ def evaluate_sequence(
             r = rec.step(img, timestamp=float(ti))
             T_est.append(r.T_world_cam)
             if recon_every and r.points_cam is not None:
-                pred_pts.append((i, r.points_cam))
+                pred_pts.append((i, r.points_cam, r.conf))
         T_est = np.stack(T_est)
         fps_ms = rec.graph_latency_ms()
         units = rec.package.units
@@ -160,8 +182,8 @@ def evaluate_sequence(
         from abot_edge.recon_metrics import recon_metrics
 
         # local point maps placed by the estimated trajectory, against the true surface
-        P = np.concatenate([(p @ T_est[i][:3, :3].T + T_est[i][:3, 3]).reshape(-1, 3) for i, p in pred_pts])
-        G = np.concatenate([gt_world_points(cam, i).reshape(-1, 3) for i, _ in pred_pts])
+        P = np.concatenate([(p @ T_est[i][:3, :3].T + T_est[i][:3, 3]).reshape(-1, 3) for i, p, _ in pred_pts])
+        G = np.concatenate([gt_world_points(cam, i).reshape(-1, 3) for i, _, _ in pred_pts])
         ok = np.isfinite(G).all(1)
         m = recon_metrics(
             P[ok], G[ok], threshold=0.05 * float(np.nanmedian(np.linalg.norm(G - T_gt[0][:3, 3], axis=1)))
@@ -169,6 +191,20 @@ def evaluate_sequence(
         row["recon"] = {
             k: m[k] for k in ("chamfer", "accuracy", "completeness", "f1", "precision", "recall", "threshold", "scale")
         }
+        # the confidence, scored per pixel in each frame's own camera frame:
+        # relative point error after one median scale per frame (relative-unit
+        # models answer up to scale), capped at 1; sky pixels count as 1
+        errs, confs = [], []
+        for i, p, c in pred_pts:
+            g = gt_cam_points(cam, i)[0].reshape(-1, 3)
+            p = p.reshape(-1, 3).astype(np.float64)
+            ok = np.isfinite(g).all(1) & np.isfinite(p).all(1)
+            s = np.median(g[ok, 2]) / max(np.median(p[ok, 2]), 1e-9) if ok.any() else 1.0
+            e = np.ones(len(g))
+            e[ok] = np.minimum(np.linalg.norm(s * p[ok] - g[ok], axis=1) / np.linalg.norm(g[ok], axis=1), 1.0)
+            errs.append(e)
+            confs.append(np.asarray(c, np.float64).ravel())
+        row["recon"]["conf_ranking"] = conf_ranking(np.concatenate(errs), np.concatenate(confs))
     return row
 
 

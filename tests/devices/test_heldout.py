@@ -1,6 +1,6 @@
 import numpy as np
 import pytest
-from abot_devices.heldout import HELDOUT_SEED_BASE, classical_vo, constant_velocity, heldout_table
+from abot_devices.heldout import HELDOUT_SEED_BASE, classical_vo, conf_ranking, constant_velocity, heldout_table
 from abot_devices.sim import SimCamera
 from abot_edge.metrics import evaluate
 
@@ -14,7 +14,19 @@ def test_heldout_table_structure(tiny_package):
     assert set(res["model_beats_constant_velocity"]) == {"ate_rmse", "rpe_t", "rpe_r"}
     rc = res["rows"][0]["recon"]
     assert 0 <= rc["f1"] <= 1 and rc["chamfer"] > 0
+    cr = rc["conf_ranking"]
+    assert set(cr) == {"all", "top25", "oracle25", "top50", "oracle50"}
+    assert 0 <= cr["oracle25"] <= cr["oracle50"] <= cr["all"] <= 1 and cr["oracle50"] <= cr["top50"]
     assert res["units"] == "relative" and "ate_se3" not in res["rows"][0]["model"]
+
+
+def test_conf_ranking_tells_a_knowing_confidence_from_noise():
+    rng = np.random.default_rng(0)
+    err = rng.exponential(0.1, 10_000)
+    knows, noise = conf_ranking(err, -err), conf_ranking(err, rng.random(10_000))
+    assert knows["top50"] == pytest.approx(knows["oracle50"]) and knows["top25"] < knows["top50"] < knows["all"]
+    assert abs(noise["top50"] - noise["all"]) < 0.05 * noise["all"] < knows["all"] - knows["top50"]
+    assert conf_ranking(err, err)["top50"] > noise["all"]  # a confidence that is backwards
 
 
 def test_metric_package_is_also_scored_without_the_scale_fit(tiny_package, tmp_path):
