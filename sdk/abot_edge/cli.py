@@ -484,6 +484,7 @@ def cmd_train(args) -> int:
         cpu_bf16=args.cpu_bf16,
         weight_decay=args.weight_decay,
         w_pose=args.w_pose,
+        conf_tau=args.conf_tau,
         w_flow=args.w_flow,
         ema=args.ema,
     )
@@ -864,6 +865,12 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--cpu-bf16", action="store_true")
     t.add_argument("--weight-decay", type=float, default=0.05, help="AdamW decoupled weight decay")
     t.add_argument("--w-pose", type=float, default=1.0, help="weight of the pose loss against points and normals")
+    t.add_argument(
+        "--conf-tau",
+        type=float,
+        default=0.1,
+        help="stage III: the confidence target is 'relative point error below this' (a weak model: raise it)",
+    )
     t.add_argument(
         "--ema", type=float, default=0.999, help="EMA decay of the exported weights (short fine-tunes: 0.99)"
     )
