@@ -9,7 +9,8 @@
 #   II   the refiner (fresh, zero residual) + the rest at a lower rate, full composition loss
 #   IM   stage I again from II's EMA with metric outputs (--units metric: metres, losses in the clip unit),
 #        stopped at 1050 of a 1500-step schedule and resumed to the end (the same as one run to 1500)
-#   IIM  stage II on IM's raw weights: fresh refiner, composition loss (the shipped default)
+#   IIM  stage II on IM's raw weights: fresh refiner, composition loss
+#   IIIM stage III on IIM's EMA: the confidence branch only (the shipped default)
 # THREADS (default 2) per run; the stop steps are those of the shipped model.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
@@ -32,3 +33,11 @@ train --stage I --steps 1500 --lr 1.5e-4 --warmup 50 --clip-len 10 --sim-fps 30 
   --adjacent-only --units metric --data sim:600000 --init runs/edge_p45_II/final/ema.safetensors --out runs/edge_metric_I
 train --stage II --steps 500 --lr 4e-5 --warmup 30 --clip-len 10 --sim-fps 30 --interval 1,2 --w-flow 0.05 \
   --ema 0.99 --data sim:640000 --init runs/edge_metric_I/last/model.safetensors --reinit refiner --out runs/edge_metric_II
+[ -d runs/edge_metric_II/final ] || cp -r runs/edge_metric_II/last runs/edge_metric_II/final
+# stage III (session 6): only the confidence branch trains (the pose path and
+# points are bit-identical to edge_metric_II's EMA); target: relative point
+# error below 0.1; 1200 steps at the deployed 15 fps, ~15 min on one thread
+train --stage III --steps 1200 --lr 3e-4 --warmup 30 --clip-len 10 --sim-fps 15 --interval 1,2 --ema 0.99 \
+  --mix with-real --conf-tau 0.1 --data sim:880000 --init runs/edge_metric_II/final/ema.safetensors \
+  --out runs/edge_metric_III
+[ -d runs/edge_metric_III/final ] || cp -r runs/edge_metric_III/last runs/edge_metric_III/final

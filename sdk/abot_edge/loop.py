@@ -87,6 +87,11 @@ class LoopConfig:
     reproj_px: float = 2.0
     min_ncc: float = 0.8  # photometric agreement of the warped point map
     min_overlap: float = 0.3  # share of confident pixels of i that land inside j
+    # PnP / photometric pixels: confidence >= this times the frame's median. With
+    # a trained confidence, 0.5 also dropped the textured edges where ORB finds
+    # its keypoints (loop seed 1000123: PnP inliers 37-64 instead of 80-149,
+    # loop-closed ATE 0.84 m instead of 0.61); 0.25 keeps them and drops sky
+    conf_rel: float = 0.25
     budget_mb: float = 256.0  # keyframe images + point samples
     points_per_keyframe: int = 3000
     model: str = "se3"  # se3 | sim3
@@ -356,7 +361,7 @@ class LoopVerifier:
         PnP of a's points in b, and the window's median depths of a and b."""
         T_model, pts, conf, z_b = self.window(ctx_b, img_a)
         z_a = _median_depth(pts, conf)
-        mask = (conf >= 0.5 * float(np.median(conf))) & np.isfinite(pts).all(-1) & (pts[..., 2] > 1e-6)
+        mask = (conf >= self.cfg.conf_rel * float(np.median(conf))) & np.isfinite(pts).all(-1) & (pts[..., 2] > 1e-6)
         f = focal_from_points(pts, mask)
         T_pnp, info = (None, {"matches": 0, "inliers": 0})
         if np.isfinite(f) and f > 0:
@@ -425,7 +430,9 @@ class LoopVerifier:
                 reasons.append("translation disagreement")
             # both directions measure the same edge: average them
             T = _average_T(Tp_j_i, inv_T(Tb))
-        photo = photometric_check(imgs_i[-1], imgs_j[-1], pts_i, conf_i, T, 0.5 * float(np.median(conf_i)), f_i)
+        photo = photometric_check(
+            imgs_i[-1], imgs_j[-1], pts_i, conf_i, T, self.cfg.conf_rel * float(np.median(conf_i)), f_i
+        )
         checks.update(ncc=photo["ncc"], overlap=photo["overlap"])
         if photo["ncc"] < cfg.min_ncc:
             reasons.append("photometric")
