@@ -244,6 +244,9 @@ def heldout_table(
     mean["model"]["rpe_t_parts"] = {
         k: float(np.mean([r["model"]["rpe_t_parts"][k] for r in rows])) for k in ("true_length", "true_direction")
     }
+    if all("recon" in r for r in rows):
+        cr = [r["recon"]["conf_ranking"] for r in rows]
+        mean["model"]["conf_ranking"] = {k: float(np.mean([c[k] for c in cr])) for k in cr[0]}
     beats_cv = {k: mean["model"][k] < mean["constant_velocity"][k] for k in ("ate_rmse", "rpe_t", "rpe_r")}
     return {
         "model_dir": str(model_dir),

@@ -17,6 +17,7 @@ def test_heldout_table_structure(tiny_package):
     cr = rc["conf_ranking"]
     assert set(cr) == {"all", "top25", "oracle25", "top50", "oracle50"}
     assert 0 <= cr["oracle25"] <= cr["oracle50"] <= cr["all"] <= 1 and cr["oracle50"] <= cr["top50"]
+    assert set(res["mean"]["model"]["conf_ranking"]) == set(cr)
     assert res["units"] == "relative" and "ate_se3" not in res["rows"][0]["model"]
 
 
