@@ -76,7 +76,9 @@ class CorrStem(nn.Module):
         h, w = -(-cfg.img_h // 2), -(-cfg.img_w // 2)  # the stride-2 features' grid
         D, x = 2 * r + 1, torch.arange(w)
         idx = torch.stack([j * (w + 2 * r) + x[:, None] + torch.arange(D)[None] for j in range(D)], 1)  # [w, D, D]
-        self.register_buffer("band_idx", idx.reshape(1, 1, w, D * D).expand(1, h, w, D * D).contiguous(), persistent=False)
+        self.register_buffer(
+            "band_idx", idx.reshape(1, 1, w, D * D).expand(1, h, w, D * D).contiguous(), persistent=False
+        )
 
     def features(self, x: torch.Tensor) -> torch.Tensor:
         return F.normalize(F.conv2d(F.gelu(F.conv2d(x, self.w1, stride=2, padding=1)), self.w2, padding=1), dim=1)

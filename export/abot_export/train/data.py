@@ -231,8 +231,15 @@ def make_clips(mix: str, width: int, height: int, clip_len: int, seed_base: int 
         rng_seed = kw.pop("rng_seed", 0)
         return Interleaved(
             [
-                SimClips(width, height, clip_len, mix=MIXES[m], seed_base=seed_base + i * STREAM_SEED_STRIDE,
-                         rng_seed=rng_seed + i, **kw)
+                SimClips(
+                    width,
+                    height,
+                    clip_len,
+                    mix=MIXES[m],
+                    seed_base=seed_base + i * STREAM_SEED_STRIDE,
+                    rng_seed=rng_seed + i,
+                    **kw,
+                )
                 for i, m in enumerate(STREAMS[mix])
             ]
         )
