@@ -15,6 +15,7 @@ from pathlib import Path
 from .errors import AbotEdgeError, InputError
 
 log = logging.getLogger("abot_edge")
+MAP_FEW_CONFIDENT = 0.01  # below this share of confident pixels, run's summary warns
 
 
 def _need_export():
@@ -208,6 +209,7 @@ def run_stream(args) -> dict:
             "latency_ms": rec.graph_latency_ms(),
             "peak_rss_mb": _peak_rss_mb(),
             "map_points": len(vmap) if vmap is not None else 0,
+            "map_confident_fraction": vmap.confident_fraction() if vmap is not None else None,
             "serial": sink.stats if sink is not None else None,
             "outputs": sorted(p.name for p in out.iterdir()),
             "final_position": np.asarray(rec.chain.T_world_cur[:3, 3]).tolist(),
@@ -215,6 +217,15 @@ def run_stream(args) -> dict:
         }
         if gt_writer is not None and gt_writer.n >= 3:
             summary["eval"] = _eval_against_gt(out)
+        cf = summary["map_confident_fraction"]
+        if cf is not None and cf < MAP_FEW_CONFIDENT:
+            # e.g. the simulator-trained default on real footage: an empty map says nothing by itself
+            summary["warning"] = (
+                f"the map kept {100 * cf:.2f}% of the pixels: the model's confidence was below --conf "
+                f"{args.conf} almost everywhere (footage unlike what it was trained on?); its points are "
+                "unreliable here; to map them anyway, lower --conf (e.g. --conf 0.01)"
+            )
+            print(f"abot-edge: warning: {summary['warning']}", file=sys.stderr)
         tmp = out / "summary.json.tmp"
         tmp.write_text(json.dumps(summary, indent=2) + "\n")
         tmp.replace(out / "summary.json")

@@ -22,6 +22,12 @@ class VoxelMap:
         self.sums = np.empty((0, 3), np.float64)
         self.colors = np.empty((0, 3), np.float64)
         self.counts = np.empty(0, np.int64)
+        # pixels offered / passing the confidence threshold, over all inserts
+        self.pixels_seen = self.pixels_confident = 0
+
+    def confident_fraction(self) -> float | None:
+        """Share of the offered pixels at or above the confidence threshold (None before any)."""
+        return self.pixels_confident / self.pixels_seen if self.pixels_seen else None
 
     def __len__(self) -> int:
         return len(self.keys)
@@ -34,7 +40,10 @@ class VoxelMap:
 
     def insert(self, points_world: np.ndarray, conf: np.ndarray, colors: np.ndarray | None = None) -> int:
         pts = points_world.reshape(-1, 3)
-        keep = (conf.reshape(-1) >= self.conf_threshold) & np.isfinite(pts).all(1)
+        confident = conf.reshape(-1) >= self.conf_threshold
+        self.pixels_seen += len(confident)
+        self.pixels_confident += int(confident.sum())
+        keep = confident & np.isfinite(pts).all(1)
         pts = pts[keep]
         col = colors.reshape(-1, 3)[keep] if colors is not None else np.zeros_like(pts)
         if len(pts) > self.max_points_per_frame:

@@ -107,7 +107,7 @@ def test_drive_paired_mix_alternates_its_streams_and_resumes_the_same_clips():
     want = [data.next_clip()["images"] for _ in range(3)]
     again = make_clips("drive-paired", 56, 32, 3, **kw)
     again.load_state(st)
-    assert all(torch.equal(a["images"], w) for a, w in zip([again.next_clip() for _ in range(3)], want))
+    assert all(torch.equal(a["images"], w) for a, w in zip([again.next_clip() for _ in range(3)], want, strict=True))
     assert not torch.equal(first[0]["images"], first[1]["images"])
     with pytest.raises(ValueError, match="unknown mix"):
         make_clips("drivez", 56, 32, 3)

@@ -35,6 +35,14 @@ def test_run_on_video_writes_all_outputs(tiny_package, video, tmp_path, capsys):
     assert len(np.loadtxt(out / "trajectory_kitti.txt")) == 20
     assert len(list((out / "frames").glob("*.npz"))) == 20
     assert (out / "map.ply").read_bytes().startswith(b"ply\n")
+    assert 0 < s["map_confident_fraction"] <= 1 and "warning" not in s
+    # a confidence below the threshold everywhere: an (almost) empty map, said plainly
+    out2 = tmp_path / "strict"
+    argv = ["run", str(video), "--model", str(tiny_package), "--out", str(out2), "--max-frames", "4", "--conf", "1.01"]
+    assert main(argv) == 0
+    s2 = json.loads((out2 / "summary.json").read_text())
+    assert s2["map_confident_fraction"] == 0 and s2["map_points"] == 0 and "lower --conf" in s2["warning"]
+    assert "lower --conf" in capsys.readouterr().err
 
 
 def test_run_on_shared_real_video(tiny_package, shared_dir, tmp_path):

@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 from abot_edge.mapping import VoxelMap
 from abot_edge.se3 import make_T, so3_exp
 from abot_edge.writers import TrajectoryWriter, read_tum, write_ply
@@ -45,5 +46,7 @@ def test_voxel_map_is_bounded_by_volume_not_frames(rng):
     assert len(vm) <= 1000 and len(vm) >= first
     n = vm.insert(rng.random((100, 3)).astype(np.float32) + 5, np.zeros(100))  # low confidence: dropped
     assert n == 0
+    assert vm.confident_fraction() == pytest.approx(51 * 2000 / (51 * 2000 + 100))
     pts, _ = vm.points()
     assert pts.min() >= 0 and pts.max() <= 1
+    assert VoxelMap().confident_fraction() is None

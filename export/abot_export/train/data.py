@@ -220,7 +220,7 @@ class Interleaved:
         if len(st["streams"]) != len(self.streams):
             raise ValueError(f"saved data state has {len(st['streams'])} streams, this run {len(self.streams)}")
         self.i = st["i"]
-        for s, ss in zip(self.streams, st["streams"]):
+        for s, ss in zip(self.streams, st["streams"], strict=True):
             s.load_state(ss)
 
 
