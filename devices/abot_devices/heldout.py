@@ -98,21 +98,15 @@ def rpe_t_parts(T_est: np.ndarray, T_gt: np.ndarray, t: np.ndarray) -> dict:
     }
 
 
-def gt_cam_points(cam: SimCamera, i: int) -> tuple[np.ndarray, np.ndarray]:
+def gt_cam_points(cam: SimCamera, i: int) -> np.ndarray:
     """Ground-truth points of frame i's pixels in its camera frame ``[H, W, 3]``
-    (NaN where no surface) and the camera's pose."""
-    f = cam.frame_with_gt(i)
-    H, W = f["depth"].shape
+    (NaN where no surface); ``cam.poses[i]`` places them in the world."""
+    depth = cam.frame_with_gt(i)["depth"]
+    H, W = depth.shape
     u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
-    X = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(cam.K).T * f["depth"][..., None]
-    X[f["depth"] <= 0] = np.nan
-    return X, f["T_world_cam"]
-
-
-def gt_world_points(cam: SimCamera, i: int) -> np.ndarray:
-    """Ground-truth world points of frame i's pixels ``[H, W, 3]`` (NaN where no surface)."""
-    X, T = gt_cam_points(cam, i)
-    return X @ T[:3, :3].T + T[:3, 3]
+    X = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(cam.K).T * depth[..., None]
+    X[depth <= 0] = np.nan
+    return X
 
 
 def conf_ranking(rel_err: np.ndarray, conf: np.ndarray, fractions=(0.25, 0.5)) -> dict:
@@ -182,8 +176,12 @@ def evaluate_sequence(
         from abot_edge.recon_metrics import recon_metrics
 
         # local point maps placed by the estimated trajectory, against the true surface
+        # (each dense frame's depth rendered once: its camera points serve both scores)
+        gt_cam = [gt_cam_points(cam, i).reshape(-1, 3) for i, _, _ in pred_pts]
         P = np.concatenate([(p @ T_est[i][:3, :3].T + T_est[i][:3, 3]).reshape(-1, 3) for i, p, _ in pred_pts])
-        G = np.concatenate([gt_world_points(cam, i).reshape(-1, 3) for i, _, _ in pred_pts])
+        G = np.concatenate(
+            [g @ T_gt[i][:3, :3].T + T_gt[i][:3, 3] for (i, _, _), g in zip(pred_pts, gt_cam, strict=True)]
+        )
         ok = np.isfinite(G).all(1)
         m = recon_metrics(
             P[ok], G[ok], threshold=0.05 * float(np.nanmedian(np.linalg.norm(G - T_gt[0][:3, 3], axis=1)))
@@ -195,8 +193,7 @@ def evaluate_sequence(
         # relative point error after one median scale per frame (relative-unit
         # models answer up to scale), capped at 1; sky pixels count as 1
         errs, confs = [], []
-        for i, p, c in pred_pts:
-            g = gt_cam_points(cam, i)[0].reshape(-1, 3)
+        for (_, p, c), g in zip(pred_pts, gt_cam, strict=True):
             p = p.reshape(-1, 3).astype(np.float64)
             ok = np.isfinite(g).all(1) & np.isfinite(p).all(1)
             s = np.median(g[ok, 2]) / max(np.median(p[ok, 2]), 1e-9) if ok.any() else 1.0
