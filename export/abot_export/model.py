@@ -87,7 +87,12 @@ class CorrStem(nn.Module):
         """cur, prev ``[N, 3, H, W]`` (normalised) -> ``[N, C, H/patch, W/patch]``."""
         with torch.no_grad():  # nothing below the projection learns
             fc, fp = self.features(cur), self.features(prev)
-            r, (N, _, h, _) = self.r, fc.shape
+            r, (N, _, h, w) = self.r, fc.shape
+            if tuple(self.band_idx.shape[1:3]) != (h, w):
+                raise ValueError(
+                    f"CorrStem built for a {tuple(self.band_idx.shape[1:3])} feature grid, got {(h, w)}: "
+                    "build the model from a config with this image size"
+                )
             fp = F.pad(fp, (r, r, r, r))
             # One batched matmul per image row y: f_cur(y, x) against every column
             # of the padded previous rows y + dy (all 2r+1 side by side), then the

@@ -315,6 +315,8 @@ def test_corr_stem_finds_a_known_shift():
             1,
         )
     assert torch.allclose(captured["x"][:, : n * n], F.avg_pool2d(direct, cfg.patch // 2), atol=1e-6)
+    with pytest.raises(ValueError, match="feature grid"):  # another image size: a clear error, not a gather's
+        stem(cur[..., :-14], prev[..., :-14])
 
 
 def test_extend_grows_a_checkpoint_without_changing_it(tmp_path):
