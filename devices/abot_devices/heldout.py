@@ -137,10 +137,12 @@ def evaluate_sequence(
     recon_every: int = 0,
     refiner: bool = True,
     fps: float = 15.0,
+    track_refine: str | None = None,
 ) -> dict:
     """One held-out sequence (``fps``: the camera's rate; the published
     table is at 15). ``recon_every=n`` also scores the dense points of every
-    n-th frame (rendered at the package resolution so pixels correspond)."""
+    n-th frame (rendered at the package resolution so pixels correspond).
+    ``track_refine``: the SDK's track refinement mode (None: off)."""
     if recon_every:
         pkg = load_package(model_dir)
         width, height = pkg.width, pkg.height
@@ -150,7 +152,11 @@ def evaluate_sequence(
     t = cam.times
     pred_pts = []
     with StreamingReconstructor(
-        model_dir, pose_only=not recon_every, dense_every=max(1, recon_every), refiner=refiner
+        model_dir,
+        pose_only=not recon_every,
+        dense_every=max(1, recon_every),
+        refiner=refiner,
+        track_refine=track_refine,
     ) as rec:
         T_est = []
         for i, (img, ti) in enumerate(zip(images, t, strict=True)):
@@ -161,8 +167,11 @@ def evaluate_sequence(
         T_est = np.stack(T_est)
         fps_ms = rec.graph_latency_ms()
         units = rec.package.units
+        fallbacks = rec.stats["track_fallbacks"]
     keep = ("ate_rmse", "rpe_t", "rpe_r", "scale")
     row = {"scene": scene, "trajectory": traj, "seed": seed, "frames": n_frames, "fps": fps, "latency_ms": fps_ms}
+    if track_refine:
+        row["track_fallbacks"] = fallbacks
     for name, T in (("model", T_est), ("constant_velocity", constant_velocity(T_gt))) + (
         (("classical_vo", classical_vo(images, cam.K)),) if vo else ()
     ):
@@ -214,6 +223,7 @@ def heldout_table(
     recon_every: int = 0,
     refiner: bool = True,
     fps: float = 15.0,
+    track_refine: str | None = None,
 ) -> dict:
     rows = []
     for k, (scene, traj) in enumerate(sequences):
@@ -229,6 +239,7 @@ def heldout_table(
                     recon_every=recon_every,
                     refiner=refiner,
                     fps=fps,
+                    track_refine=track_refine,
                 )
             )
     methods = [m for m in ("model", "constant_velocity", "classical_vo") if m in rows[0]]
@@ -249,6 +260,7 @@ def heldout_table(
         "model_dir": str(model_dir),
         "units": load_package(model_dir, verify_checksums=False).units,
         "refiner": refiner,
+        "track_refine": track_refine,
         "rows": rows,
         "mean": mean,
         "model_beats_constant_velocity": beats_cv,

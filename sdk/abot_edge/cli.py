@@ -106,6 +106,7 @@ def run_stream(args) -> dict:
         threads=args.threads,
         keep_image=loop or not args.pose_only,
         descriptors=loop,
+        track_refine=getattr(args, "track_refine", None),
     )
     lc = None
     if loop:
@@ -202,6 +203,8 @@ def run_stream(args) -> dict:
             "units": rec.package.units,
             "provider": args.provider,
             "pose_only": args.pose_only,
+            "track_refine": rec.track_cfg.mode if rec.track_cfg is not None else None,
+            "track_fallbacks": rec.stats["track_fallbacks"],
             "frames": traj.n,  # written to the trajectory files (a frame interrupted mid-step is not)
             "skipped": rec.stats["skipped"],
             "source_stats": getattr(source, "stats", {}),
@@ -664,6 +667,7 @@ def cmd_heldout(args) -> int:
         recon_every=args.recon_every,
         refiner=not args.no_refiner,
         fps=args.fps,
+        track_refine=args.track_refine,
     )
     return _emit(res, args.out)
 
@@ -779,6 +783,12 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--fallback-cpu", action="store_true", help="use CPU when the provider is missing")
     r.add_argument("--pose-only", action="store_true")
     r.add_argument("--dense-every", type=int, default=1)
+    r.add_argument(
+        "--track-refine",
+        default=None,
+        choices=["rotation", "direction", "full"],
+        help="correct each pose with KLT tracks on the model's depth: rotation | direction | full (see MODEL_CARD.md)",
+    )
     r.add_argument("--max-frames", type=int, default=None)
     r.add_argument("--stride", type=int, default=1)
     r.add_argument("--threads", type=int, default=None)
@@ -926,6 +936,9 @@ def build_parser() -> argparse.ArgumentParser:
     ho.add_argument("--fps", type=float, default=15.0, help="camera rate (the published table is at 15)")
     ho.add_argument("--no-refiner", action="store_true", help="run the package without its refiner (ablation)")
     ho.add_argument("--recon-every", type=int, default=0, help="also score dense points every N-th frame")
+    ho.add_argument(
+        "--track-refine", default=None, choices=["rotation", "direction", "full"], help="the SDK's KLT track refinement"
+    )
     ho.add_argument("--out", default=None)
     ho.set_defaults(fn=cmd_heldout)
 

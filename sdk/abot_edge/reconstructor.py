@@ -17,9 +17,11 @@ import numpy as np
 
 from .errors import InputError
 from .package import ModelPackage, load_package
+from .pinhole import focal_from_points
 from .preprocess import fit_to, to_rgb_float
 from .runtime import RuntimeConfig, make_session
 from .se3 import PoseChain, make_T, so3_exp, svd_orthogonalize, transform_points
+from .tracks import TrackConfig, refine_step, to_gray_u8
 
 log = logging.getLogger(__name__)
 
@@ -34,7 +36,8 @@ class FrameResult:
     axes, model units); ``conf`` ``[H, W]`` sigmoid confidence;
     ``points_world`` ``[H, W, 3]``; ``image`` ``[H, W, 3]`` the model input;
     ``descriptor`` ``[D]`` float32 mean of the encoder's patch tokens (place
-    recognition, when asked for).
+    recognition, when asked for); ``tracks`` the track refinement's
+    ``{tracks, used, rot_change_deg}`` (when it ran).
     """
 
     index: int
@@ -47,6 +50,7 @@ class FrameResult:
     points_world: np.ndarray | None = None
     image: np.ndarray | None = None
     descriptor: np.ndarray | None = None
+    tracks: dict | None = None
     latency_ms: dict = field(default_factory=dict)
 
 
@@ -165,8 +169,12 @@ class StreamingReconstructor:
     the dense head; ``dense_every=n`` runs it on every n-th frame. ``color``
     says what the frames are (rgb, bgr, gray); ``refiner=False`` skips the
     rotation refiner; ``descriptors=True`` fills ``FrameResult.descriptor``
-    (loop closure). Memory is fixed at
-    construction: nothing grows with the length of the stream.
+    (loop closure). ``track_refine``: "rotation" | "full" | a ``TrackConfig``
+    corrects each relative pose with KLT tracks lifted by the previous
+    frame's depth (``abot_edge.tracks``); it runs the dense head on every
+    frame (its outputs still follow ``pose_only`` / ``dense_every``).
+    Memory is fixed at construction: nothing grows with the length of the
+    stream.
     """
 
     def __init__(
@@ -184,9 +192,13 @@ class StreamingReconstructor:
         device_buffers: str | None = "auto",
         descriptors: bool = False,
         refiner: bool = True,
+        track_refine: str | TrackConfig | None = None,
     ):
         if dense_every < 1:
             raise ValueError(f"{dense_every=} must be >= 1")
+        if isinstance(track_refine, str):
+            track_refine = TrackConfig(mode=track_refine)
+        self.track_cfg: TrackConfig | None = track_refine
         self.package: ModelPackage = load_package(model_dir, verify_checksums=verify_checksums)
         self.rc = RuntimeConfig(provider=provider, threads=threads, fallback_to_cpu=fallback_to_cpu)
         self.pose_only = pose_only
@@ -200,7 +212,7 @@ class StreamingReconstructor:
         g = pkg.graphs
         self._enc = _Bound(g["encoder"].path, self.rc)
         self._dec = _Bound(g["decoder_step"].path, self.rc)
-        self._dense = None if pose_only else _Bound(g["dense_head"].path, self.rc)
+        self._dense = None if pose_only and track_refine is None else _Bound(g["dense_head"].path, self.rc)
         # refiner=False runs the package without its rotation refiner (ablations, A/B)
         self._ref = _Bound(g["refiner"].path, self.rc) if pkg.has_refiner and refiner else None
         # Where the cache and the dense tokens live: "cuda" when the CUDA or
@@ -244,7 +256,9 @@ class StreamingReconstructor:
         if self._dense is not None:
             self._dense_out = {"points": self._points, "conf": self._conf}
         self.chain = PoseChain()
-        self.stats = {"frames": 0, "skipped": 0, "size_changes": 0, "dense_frames": 0}
+        self.stats = {"frames": 0, "skipped": 0, "size_changes": 0, "dense_frames": 0, "track_fallbacks": 0}
+        self._track_prev: tuple[np.ndarray, np.ndarray, float] | None = None  # gray, depth, focal of frame n-1
+        self._track_ms, self._track_calls = 0.0, 0
         self._last_ts: float | None = None
         self._last_size: tuple[int, int] | None = None
         self.index = 0
@@ -259,6 +273,7 @@ class StreamingReconstructor:
             self._f_hist.fill(0)
             self._f_valid.fill(0)
         self.chain.reset()
+        self._track_prev = None
         self._last_ts = None
         self._last_size = None
         self.index = 0
@@ -282,6 +297,8 @@ class StreamingReconstructor:
         ):
             if b is not None and b.calls:
                 out[name] = b.ms_total / b.calls
+        if self._track_calls:
+            out["tracks"] = self._track_ms / self._track_calls
         return out
 
     # ----------------------------------------------------------------- step
@@ -361,23 +378,45 @@ class StreamingReconstructor:
                 self._f_hist[-1] = self._f[0]
                 self._f_valid[-1] = 1.0
             T_prev_cur = make_T(R, self._trans[0].astype(np.float64))
-            T_world_cam = self.chain.push(T_prev_cur)
-        else:
-            T_world_cam = self.chain.T_world_cur.copy()
+        track_info = gray = None
+        if self.track_cfg is not None:
+            t0 = time.perf_counter()
+            gray = to_gray_u8(frame)
+            if T_prev_cur is not None and self._track_prev is not None:
+                g_prev, z_prev, f_prev = self._track_prev
+                T_prev_cur, track_info = refine_step(g_prev, gray, z_prev, f_prev, T_prev_cur, self.track_cfg)
+                self.stats["track_fallbacks"] += int(track_info["used"] == 0)
+            lat["tracks"] = (time.perf_counter() - t0) * 1e3
+            self._track_ms += lat["tracks"]
+            self._track_calls += 1
+        T_world_cam = self.chain.T_world_cur.copy() if T_prev_cur is None else self.chain.push(T_prev_cur)
 
         res = FrameResult(
-            index=n, timestamp=timestamp, T_world_cam=T_world_cam, T_prev_cur=T_prev_cur, dw=dw, latency_ms=lat
+            index=n,
+            timestamp=timestamp,
+            T_world_cam=T_world_cam,
+            T_prev_cur=T_prev_cur,
+            dw=dw,
+            tracks=track_info,
+            latency_ms=lat,
         )
         if self.descriptors:
             tok = self._tokens.numpy() if isinstance(self._tokens, DeviceBuffer) else self._tokens
             res.descriptor = tok[0].mean(0)
-        if self._dense is not None and (n % self.dense_every == 0 if dense is None else dense):
+        want = not self.pose_only and (n % self.dense_every == 0 if dense is None else dense)
+        if self._dense is not None and (want or self.track_cfg is not None):
             self._dense.bind({"hidden": cur}, self._dense_out)
             lat["dense_head"] = self._dense.run()
-            res.points_cam = self._points[0].copy()
-            res.conf = 1.0 / (1.0 + np.exp(-self._conf[0]))
-            res.points_world = transform_points(T_world_cam, res.points_cam)
-            self.stats["dense_frames"] += 1
+            conf = 1.0 / (1.0 + np.exp(-self._conf[0]))
+            if self.track_cfg is not None:
+                # the model's own focal, fitted to its points (the confident ones)
+                focal = focal_from_points(self._points[0], conf >= 0.25 * np.median(conf))
+                self._track_prev = (gray, self._points[0][..., 2].copy(), focal)
+            if want:
+                res.points_cam = self._points[0].copy()
+                res.conf = conf
+                res.points_world = transform_points(T_world_cam, res.points_cam)
+                self.stats["dense_frames"] += 1
         if self.keep_image:
             res.image = frame
         self._last_ts = timestamp if timestamp is not None else self._last_ts

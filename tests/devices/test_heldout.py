@@ -84,3 +84,11 @@ def test_rpe_t_parts_split_direction_from_length_error():
     parts = rpe_t_parts(np.stack(out), T, t)
     full = evaluate(t, T, t, np.stack(out), "sim3", deltas=(1,), max_diff=1e-6)["rpe_t"]
     assert parts["true_length"] < 1e-6 and parts["true_direction"] == pytest.approx(full, rel=1e-6)
+
+
+def test_heldout_with_track_refinement_reports_it(tiny_package):
+    res = heldout_table(tiny_package, n_frames=8, sequences=(("room", "handheld"),), vo=False, track_refine="rotation")
+    row = res["rows"][0]
+    assert res["track_refine"] == "rotation" and 0 <= row["track_fallbacks"] <= 7
+    assert "tracks" in row["latency_ms"] and np.isfinite(row["model"]["rpe_r"])
+    assert heldout_table(tiny_package, n_frames=4, sequences=(("room", "handheld"),), vo=False)["track_refine"] is None

@@ -43,6 +43,13 @@ def test_run_on_video_writes_all_outputs(tiny_package, video, tmp_path, capsys):
     s2 = json.loads((out2 / "summary.json").read_text())
     assert s2["map_confident_fraction"] == 0 and s2["map_points"] == 0 and "lower --conf" in s2["warning"]
     assert "lower --conf" in capsys.readouterr().err
+    # pose-only with the track refinement: the depth is computed, no map is written
+    out3 = tmp_path / "tracks"
+    argv = ["run", str(video), "--model", str(tiny_package), "--out", str(out3), "--max-frames", "6", "--pose-only"]
+    assert main([*argv, "--track-refine", "rotation"]) == 0
+    s3 = json.loads((out3 / "summary.json").read_text())
+    assert s3["track_refine"] == "rotation" and 0 <= s3["track_fallbacks"] <= 5 and s3["map_points"] == 0
+    assert {"dense_head", "tracks"} <= set(s3["latency_ms"]) and len(read_tum(out3 / "trajectory_tum.txt")[0]) == 6
 
 
 def test_run_on_shared_real_video(tiny_package, shared_dir, tmp_path):

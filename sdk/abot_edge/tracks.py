@@ -1,0 +1,186 @@
+"""Track refinement: the model's relative pose corrected by KLT tracks.
+
+Per frame pair: Shi-Tomasi corners of the previous frame tracked into the
+current one (pyramidal Lucas-Kanade, forward-backward checked), lifted to 3D
+with the model's own depth of the previous frame, then a few Gauss-Newton
+steps on their reprojection error in the current frame with the model's
+pose as a prior. The model's depth is wrong by tens of percent (more on
+streets than in rooms), so each point's depth is a noise term, not a fact:
+its 2x2 pixel covariance is ``sigma_px^2 I + (depth_rel z)^2 j j^T`` with
+``j = d uv / d z``, which is zero for a pure rotation. Rotation comes out of
+the tracks almost regardless of the depth; translation only as far as the
+depth can be trusted.
+
+The prior on the model's translation is loose along its own direction: the
+model's step *length* is its weakest output (a third of the truth on
+held-out drives, where its depth is about right), and a tight length prior
+left that radial flow to be explained by a yaw (a steady 0.09 deg/frame
+drift on street sequences).
+
+Modes: ``rotation`` keeps the refined rotation and the model's translation;
+``direction`` also the refined translation direction, at the model's step
+length; ``full`` the refined translation too (right where the depth is:
+rooms seen from a distance, fields; wrong on streets). The held-out figures
+per mode are in ``models/MODEL_CARD.md``. numpy + OpenCV only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from .se3 import inv_T
+
+MODES = ("rotation", "direction", "full")
+
+
+@dataclass(frozen=True)
+class TrackConfig:
+    """``sigma_px``: tracking noise (px). ``depth_rel``: the model depth's
+    relative standard deviation. The model pose's standard deviations:
+    ``prior_rot_rad`` per axis; across its translation direction
+    ``prior_trans_rel`` x step length + ``prior_trans_m``, along it
+    ``prior_length_rel`` x step length + ``prior_trans_m``. ``gate``: Huber
+    threshold on the Mahalanobis residual; tracks beyond ``4 x gate`` at the
+    model pose are dropped as mistracks."""
+
+    mode: str = "rotation"
+    max_corners: int = 400
+    quality: float = 0.01
+    min_distance_px: int = 5
+    window_px: int = 15
+    levels: int = 3
+    fb_px: float = 0.5
+    sigma_px: float = 0.5
+    depth_rel: float = 1.0
+    prior_rot_rad: float = 0.012
+    prior_trans_rel: float = 0.3
+    prior_trans_m: float = 0.005
+    prior_length_rel: float = 3.0
+    gate: float = 6.0
+    iterations: int = 6
+    min_tracks: int = 12
+
+    def __post_init__(self):
+        if self.mode not in MODES:
+            raise ValueError(f"unknown {self.mode=}; one of {MODES}")
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def to_gray_u8(frame: np.ndarray) -> np.ndarray:
+    """Model input ``[H, W, 3]`` float RGB in [0, 1] -> ``[H, W]`` uint8."""
+    import cv2
+
+    return cv2.cvtColor(np.clip(frame * 255.0 + 0.5, 0, 255).astype(np.uint8), cv2.COLOR_RGB2GRAY)
+
+
+def klt_tracks(gray_prev: np.ndarray, gray_cur: np.ndarray, cfg: TrackConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Corners of ``gray_prev`` and where they went in ``gray_cur``: two
+    ``[N, 2]`` float64 arrays in OpenCV pixel coordinates (pixel i's centre at
+    i); only tracks that come back to within ``fb_px`` of their start."""
+    import cv2
+
+    empty = np.zeros((0, 2))
+    p0 = cv2.goodFeaturesToTrack(gray_prev, cfg.max_corners, cfg.quality, cfg.min_distance_px)
+    if p0 is None:
+        return empty, empty
+    lk = {"winSize": (cfg.window_px, cfg.window_px), "maxLevel": cfg.levels}
+    p1, st, _ = cv2.calcOpticalFlowPyrLK(gray_prev, gray_cur, p0, None, **lk)
+    pb, st2, _ = cv2.calcOpticalFlowPyrLK(gray_cur, gray_prev, p1, None, **lk)
+    back = np.linalg.norm((pb - p0).reshape(-1, 2), axis=1)
+    ok = (st.ravel() == 1) & (st2.ravel() == 1) & (back < cfg.fb_px)
+    return p0.reshape(-1, 2)[ok].astype(np.float64), p1.reshape(-1, 2)[ok].astype(np.float64)
+
+
+def refine_step(
+    gray_prev: np.ndarray,
+    gray_cur: np.ndarray,
+    depth_prev: np.ndarray,
+    focal_px: float,
+    T_prev_cur: np.ndarray,
+    cfg: TrackConfig,
+) -> tuple[np.ndarray, dict]:
+    """The model's ``T_prev_cur`` ``[4, 4]`` refined by tracks (see the module
+    docstring). ``depth_prev`` ``[H, W]``: the previous frame's depth (model
+    units); ``focal_px``: the pinhole focal at this resolution, principal
+    point at the image centre. Returns the refined pose and ``{tracks, used,
+    rot_change_deg}``; with fewer than ``min_tracks`` usable tracks the model's
+    pose comes back unchanged (``used`` 0)."""
+    import cv2
+
+    H, W = depth_prev.shape
+    info = {"tracks": 0, "used": 0, "rot_change_deg": 0.0}
+    if not (np.isfinite(focal_px) and focal_px > 0):
+        return T_prev_cur, info
+    a, b = klt_tracks(gray_prev, gray_cur, cfg)
+    info["tracks"] = len(a)
+    if len(a) < cfg.min_tracks:
+        return T_prev_cur, info
+    z = cv2.remap(
+        np.ascontiguousarray(depth_prev, np.float32),
+        a[:, :1].astype(np.float32),
+        a[:, 1:].astype(np.float32),
+        cv2.INTER_LINEAR,
+    ).ravel()
+    ok = np.isfinite(z) & (z > 1e-3)
+    a, b, z = a[ok], b[ok], z[ok].astype(np.float64)
+    if len(a) < cfg.min_tracks:
+        return T_prev_cur, info
+    cx, cy = W / 2 - 0.5, H / 2 - 0.5  # the image centre in OpenCV pixel coordinates
+    X = np.stack([(a[:, 0] - cx) / focal_px * z, (a[:, 1] - cy) / focal_px * z, z], 1)  # [N, 3] previous camera
+    K = np.array([[focal_px, 0, cx], [0, focal_px, cy], [0, 0, 1.0]])
+    # unknowns: Rodrigues vector and translation of T_cur_prev (what projectPoints takes)
+    T_cp = inv_T(T_prev_cur)
+    x_m = np.concatenate([cv2.Rodrigues(T_cp[:3, :3])[0].ravel(), T_cp[:3, 3]])
+    step = np.linalg.norm(x_m[3:])
+    I_m = np.zeros((6, 6))
+    I_m[:3, :3] = np.eye(3) / cfg.prior_rot_rad**2
+    d = x_m[3:] / step if step > 1e-12 else np.zeros(3)
+    along = np.outer(d, d)
+    s_across = cfg.prior_trans_rel * step + cfg.prior_trans_m
+    s_along = cfg.prior_length_rel * step + cfg.prior_trans_m
+    I_m[3:, 3:] = (np.eye(3) - along) / s_across**2 + along / s_along**2
+    x, keep = x_m.copy(), None
+    for it in range(cfg.iterations):
+        rv, tv = x[:3], x[3:]
+        uv, J = cv2.projectPoints(X, rv, tv, K, None)
+        uv, J = uv.reshape(-1, 2), J[:, :6].reshape(-1, 2, 6)  # [N, 2], [N, 2, 6]
+        eps = 1e-3
+        uv_z = cv2.projectPoints(X * (1 + eps), rv, tv, K, None)[0].reshape(-1, 2)
+        jz = (uv_z - uv) / (eps * z[:, None])  # [N, 2] d uv / d z
+        r = uv - b  # [N, 2]
+        # C = sigma^2 I + s_z^2 j j^T, inverted by Sherman-Morrison:
+        # C^-1 = (I - kappa j j^T) / sigma^2, kappa = s_z^2 / (sigma^2 + s_z^2 |j|^2)
+        s2 = (cfg.depth_rel * z) ** 2  # [N] the depth's variance
+        kappa = s2 / (cfg.sigma_px**2 + s2 * (jz * jz).sum(1))  # [N]
+        jr = (jz * r).sum(1)  # [N]
+        m2 = ((r * r).sum(1) - kappa * jr**2) / cfg.sigma_px**2  # [N] squared Mahalanobis residual
+        if it == 0:
+            keep = m2 < (4 * cfg.gate) ** 2
+            if keep.sum() < cfg.min_tracks:
+                return T_prev_cur, info
+        w = np.where(m2 < cfg.gate**2, 1.0, cfg.gate / np.sqrt(np.maximum(m2, 1e-12))) * keep  # [N] Huber
+        Jj = np.einsum("nki,nk->ni", J, jz)  # [N, 6]
+        Jw = (J * w[:, None, None]).reshape(-1, 6)  # [2N, 6]
+        A = (Jw.T @ J.reshape(-1, 6) - (Jj * (w * kappa)[:, None]).T @ Jj) / cfg.sigma_px**2 + I_m
+        g = (Jw.T @ r.reshape(-1) - Jj.T @ (w * kappa * jr)) / cfg.sigma_px**2 + I_m @ (x - x_m)
+        dx = -np.linalg.solve(A, g)
+        x = x + dx
+        if np.abs(dx).max() < 1e-8:
+            break
+    T = np.eye(4)
+    T[:3, :3] = cv2.Rodrigues(x[:3])[0]
+    T[:3, 3] = x[3:]
+    out = inv_T(T)
+    if cfg.mode == "rotation":
+        out[:3, 3] = T_prev_cur[:3, 3]
+    elif cfg.mode == "direction":
+        n = np.linalg.norm(out[:3, 3])
+        out[:3, 3] = out[:3, 3] / n * step if n > 1e-12 else T_prev_cur[:3, 3]
+    dR = T_prev_cur[:3, :3].T @ out[:3, :3]
+    info["used"] = int(keep.sum())
+    info["rot_change_deg"] = float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1.0, 1.0))))
+    return out, info

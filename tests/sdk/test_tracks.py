@@ -1,0 +1,93 @@
+"""Track refinement: KLT tracks on the model's depth correct its relative pose."""
+
+import cv2
+import numpy as np
+import pytest
+from abot_devices.sim import SimCamera
+from abot_edge import StreamingReconstructor
+from abot_edge.se3 import inv_T, make_T, so3_exp, so3_log
+from abot_edge.tracks import TrackConfig, klt_tracks, refine_step, to_gray_u8
+
+
+def rot_deg(R):
+    return float(np.degrees(np.linalg.norm(so3_log(R))))
+
+
+def _pair(scene, traj, seed):
+    cam = SimCamera(scene, traj, n_frames=6, width=224, height=126, seed=seed)
+    a, b = cam.frame_with_gt(2), cam.frame_with_gt(3)
+    gray = [cv2.cvtColor(x["image"], cv2.COLOR_RGB2GRAY) for x in (a, b)]
+    return gray, a["depth"], cam.K[0, 0], inv_T(a["T_world_cam"]) @ b["T_world_cam"]
+
+
+SEQS = [("room", "handheld", 11), ("field", "quadruped", 12), ("street", "drive", 13), ("street", "quadruped", 14)]
+
+
+@pytest.mark.parametrize("scene,traj,seed", SEQS)
+def test_rotation_is_recovered_whatever_the_depth_scale(scene, traj, seed):
+    """A model pose 1.5 deg off with a third of the step length, refined on the
+    true depth and on a depth twice too far: the rotation comes back to
+    < 0.1 deg (0.02-0.03 measured) either way; ``rotation`` mode keeps the
+    model's translation exactly; ``full`` on the true depth restores the step
+    length (2-18% measured, the street quadruped worst)."""
+    (g0, g1), depth, f, true = _pair(scene, traj, seed)
+    bad = make_T(true[:3, :3] @ so3_exp(np.radians([0.8, -1.2, 0.5])), 0.3 * true[:3, 3])
+    assert rot_deg(bad[:3, :3].T @ true[:3, :3]) > 1.4
+    for scale in (1.0, 2.0):
+        T, info = refine_step(g0, g1, depth * scale, f, bad, TrackConfig(mode="rotation"))
+        assert info["used"] >= 100 and info["used"] <= info["tracks"]
+        assert rot_deg(T[:3, :3].T @ true[:3, :3]) < 0.1, scale
+        assert np.array_equal(T[:3, 3], bad[:3, 3])
+        assert info["rot_change_deg"] == pytest.approx(rot_deg(bad[:3, :3].T @ T[:3, :3]), abs=1e-6)
+    T, _ = refine_step(g0, g1, depth, f, bad, TrackConfig(mode="full"))
+    assert np.linalg.norm(T[:3, 3] - true[:3, 3]) < 0.25 * np.linalg.norm(true[:3, 3])
+    T, _ = refine_step(g0, g1, depth, f, bad, TrackConfig(mode="direction"))
+    assert np.linalg.norm(T[:3, 3]) == pytest.approx(np.linalg.norm(bad[:3, 3]), rel=1e-9)
+
+
+def test_no_texture_or_no_focal_returns_the_model_pose():
+    flat = np.full((126, 224), 128, np.uint8)
+    T0 = make_T(so3_exp(np.array([0.01, 0.0, 0.0])), np.array([0.0, 0.0, 0.1]))
+    depth = np.full((126, 224), 3.0, np.float32)
+    for args in ((flat, flat, depth, 150.0), (*_pair("room", "handheld", 11)[0], depth, float("nan"))):
+        T, info = refine_step(*args, T0, TrackConfig())
+        assert T is T0 and info["used"] == 0
+    assert klt_tracks(flat, flat, TrackConfig())[0].shape == (0, 2)
+
+
+def test_unknown_mode_is_a_clear_error():
+    with pytest.raises(ValueError, match="mode"):
+        TrackConfig(mode="translation")
+
+
+def test_to_gray_u8_matches_opencv():
+    rng = np.random.default_rng(0)
+    u8 = rng.integers(0, 256, (10, 12, 3), dtype=np.uint8)
+    assert np.array_equal(to_gray_u8(u8.astype(np.float32) / 255), cv2.cvtColor(u8, cv2.COLOR_RGB2GRAY))
+
+
+def test_reconstructor_track_refine_pose_only(tiny_package):
+    """Pose-only with track refinement: the dense head runs (the depth is
+    needed) but no points come out; ``rotation`` mode changes only the
+    rotation of the model's step (the model's own outputs do not depend on
+    it); every frame after the first reports its tracks or counts a fallback;
+    reset starts again without a previous frame."""
+    cam = SimCamera("room", "handheld", n_frames=8, width=224, height=126, seed=21)
+    imgs = [f.image for f in cam]
+    with StreamingReconstructor(tiny_package, pose_only=True) as plain:
+        base = [plain.step(im).T_prev_cur for im in imgs]
+    with StreamingReconstructor(tiny_package, pose_only=True, track_refine="rotation") as rec:
+        out = [rec.step(im) for im in imgs]
+        assert out[0].tracks is None and all(r.tracks is not None for r in out[1:])
+        assert all(r.points_cam is None for r in out) and rec.stats["dense_frames"] == 0
+        assert rec.stats["track_fallbacks"] == sum(r.tracks["used"] == 0 for r in out[1:])
+        assert "tracks" in out[1].latency_ms and "tracks" in rec.graph_latency_ms()
+        for r, T in zip(out[1:], base[1:], strict=True):
+            assert np.array_equal(r.T_prev_cur[:3, 3], T[:3, 3])
+        rec.reset()
+        assert rec.step(imgs[0]).tracks is None and rec.step(imgs[1]).tracks is not None
+    with StreamingReconstructor(tiny_package, dense_every=3, track_refine="direction") as rec:
+        out = [rec.step(im) for im in imgs]
+        assert [r.points_cam is not None for r in out] == [i % 3 == 0 for i in range(8)]
+        for r, T in zip(out[1:], base[1:], strict=True):
+            assert np.linalg.norm(r.T_prev_cur[:3, 3]) == pytest.approx(np.linalg.norm(T[:3, 3]), rel=1e-9)
