@@ -101,8 +101,11 @@ def run_bench(
     checkpoints: int = 10,
     with_torch: bool = True,
     checkpoint: str | None = None,
+    track_refine: str | None = None,
 ) -> dict:
-    rec = StreamingReconstructor(model_dir, provider=provider, pose_only=pose_only, threads=threads)
+    rec = StreamingReconstructor(
+        model_dir, provider=provider, pose_only=pose_only, threads=threads, track_refine=track_refine
+    )
     pkg = rec.package
     data = make_frames(frames + warmup, pkg.height, pkg.width)
     for i in range(warmup):
@@ -111,6 +114,7 @@ def run_bench(
     for b in (rec._enc, rec._dec, rec._dense, rec._ref):
         if b is not None:
             b.ms_total, b.calls = 0.0, 0
+    rec._track_ms, rec._track_calls = 0.0, 0
     gc.collect()
     if heap:
         import tracemalloc
@@ -138,6 +142,7 @@ def run_bench(
         "model": str(model_dir),
         "provider": provider,
         "pose_only": pose_only,
+        "track_refine": track_refine,
         "frames": frames,
         "precision": pkg.precision,
         "resolution": [pkg.height, pkg.width],

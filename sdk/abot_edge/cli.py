@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 from .errors import AbotEdgeError, InputError
+from .tracks import MODES as TRACK_MODES
 
 log = logging.getLogger("abot_edge")
 MAP_FEW_CONFIDENT = 0.01  # below this share of confident pixels, run's summary warns
@@ -686,6 +687,7 @@ def cmd_bench(args) -> int:
         heap=args.heap,
         with_torch=not args.no_torch,
         checkpoint=args.checkpoint,
+        track_refine=args.track_refine,
     )
     return _emit(res, args.out)
 
@@ -786,7 +788,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument(
         "--track-refine",
         default=None,
-        choices=["rotation", "direction", "full"],
+        choices=TRACK_MODES,
         help="correct each pose with KLT tracks on the model's depth: rotation | direction | full (see MODEL_CARD.md)",
     )
     r.add_argument("--max-frames", type=int, default=None)
@@ -936,9 +938,7 @@ def build_parser() -> argparse.ArgumentParser:
     ho.add_argument("--fps", type=float, default=15.0, help="camera rate (the published table is at 15)")
     ho.add_argument("--no-refiner", action="store_true", help="run the package without its refiner (ablation)")
     ho.add_argument("--recon-every", type=int, default=0, help="also score dense points every N-th frame")
-    ho.add_argument(
-        "--track-refine", default=None, choices=["rotation", "direction", "full"], help="the SDK's KLT track refinement"
-    )
+    ho.add_argument("--track-refine", default=None, choices=TRACK_MODES, help="the SDK's KLT track refinement")
     ho.add_argument("--out", default=None)
     ho.set_defaults(fn=cmd_heldout)
 
@@ -953,6 +953,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--no-torch", action="store_true", help="skip the torch baselines")
     b.add_argument("--checkpoint", default=None, help="the package's source checkpoint (for the torch baselines)")
     b.add_argument("--heap", action="store_true", help="also track the Python heap (tracemalloc; slower)")
+    b.add_argument("--track-refine", default=None, choices=TRACK_MODES)
     b.add_argument("--out", default=None, help="also write the JSON here")
     b.set_defaults(fn=cmd_bench)
 

@@ -35,3 +35,12 @@ def test_memory_flat_over_5000_frames_pose_only(tiny_package):
     rss, heap = r["memory_mb_along_stream"], r["python_heap_mb_along_stream"]
     assert max(rss[i200:]) - rss[i200] < 5.0, rss
     assert max(heap[i200:]) - heap[i200] < 5.0, heap
+
+
+def test_bench_with_track_refinement_times_the_tracks(tiny_package):
+    """Pose-only with tracks still runs the dense head (the depth), and the
+    per-frame total covers every stage timed."""
+    r = run_bench(tiny_package, frames=12, warmup=4, pose_only=True, with_torch=False, track_refine="rotation")
+    ms = r["ms_per_frame"]
+    assert r["track_refine"] == "rotation" and {"dense_head", "tracks"} <= set(ms)
+    assert ms["total"] >= sum(v for k, v in ms.items() if k != "total")
