@@ -169,8 +169,8 @@ class StreamingReconstructor:
     the dense head; ``dense_every=n`` runs it on every n-th frame. ``color``
     says what the frames are (rgb, bgr, gray); ``refiner=False`` skips the
     rotation refiner; ``descriptors=True`` fills ``FrameResult.descriptor``
-    (loop closure). ``track_refine``: "rotation" | "full" | a ``TrackConfig``
-    corrects each relative pose with KLT tracks lifted by the previous
+    (loop closure). ``track_refine``: "rotation" | "direction" | "full" | a
+    ``TrackConfig`` corrects each relative pose with KLT tracks lifted by the previous
     frame's depth (``abot_edge.tracks``); it runs the dense head on every
     frame (its outputs still follow ``pose_only`` / ``dense_every``).
     Memory is fixed at construction: nothing grows with the length of the
