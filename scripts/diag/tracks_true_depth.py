@@ -1,7 +1,7 @@
 """How far can the track refinement go? Per held-out street sequence, the
 model's own steps refined (``full`` mode, true focal) on the model's depth,
 on the simulator's true depth with the shipped depth noise (``depth_rel``
-1.0: the true depth barely used), and on the true depth trusted
+8: the depth only breaks ties), and on the true depth trusted
 (``depth_rel`` 0.05), against constant velocity: the ceiling of the
 estimator when the depth is right. models/MODEL_CARD.md, "Session 7", has the figures.
 
@@ -45,8 +45,8 @@ def main(model: str, n: int) -> None:
         print(
             f"{scene} {traj} {seed}: model {score(cam, np.stack([r.T_world_cam for r in res]))} | "
             f"full on the model's depth {score(cam, compose_steps(T0, np.stack(steps_model)))} | "
-            f"full on the true depth {score(cam, compose_steps(T0, np.stack(steps_true)))} | "
-            f"trusted {score(cam, compose_steps(T0, np.stack(steps_trusted)))} | "
+            f"full on the true depth ({cfg.depth_rel:g}) {score(cam, compose_steps(T0, np.stack(steps_true)))} | "
+            f"trusted ({trusted.depth_rel:g}) {score(cam, compose_steps(T0, np.stack(steps_trusted)))} | "
             f"constant velocity {score(cam, constant_velocity(cam.poses))}",
             flush=True,
         )

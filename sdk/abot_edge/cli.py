@@ -85,6 +85,11 @@ def _whole_frame():
         signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
+def _track_mode(args) -> str | None:
+    mode = getattr(args, "track_refine", None)
+    return None if mode in (None, "off") else mode
+
+
 def run_stream(args) -> dict:
     """The body of ``abot-edge run``; every completed frame is on disk even
     when the run is interrupted (Ctrl-C, SIGTERM, a source that dies)."""
@@ -107,7 +112,7 @@ def run_stream(args) -> dict:
         threads=args.threads,
         keep_image=loop or not args.pose_only,
         descriptors=loop,
-        track_refine=getattr(args, "track_refine", None),
+        track_refine=_track_mode(args),
     )
     lc = None
     if loop:
@@ -435,6 +440,7 @@ def cmd_demo(args) -> int:
         max_frames=args.max_frames,
         stride=1,
         npz=False,
+        track_refine=args.track_refine,
     )
     summary = run_stream(ns)
     print(json.dumps(summary, indent=2))
@@ -787,9 +793,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--dense-every", type=int, default=1)
     r.add_argument(
         "--track-refine",
-        default=None,
-        choices=TRACK_MODES,
-        help="correct each pose with KLT tracks on the model's depth: rotation | direction | full (see MODEL_CARD.md)",
+        default="rotation",
+        choices=(*TRACK_MODES, "off"),
+        help="correct each pose with KLT tracks on the model's depth (default rotation; off: the model's poses as "
+        "they are; see models/MODEL_CARD.md)",
     )
     r.add_argument("--max-frames", type=int, default=None)
     r.add_argument("--stride", type=int, default=1)
@@ -981,6 +988,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--model", default=None, help="model package (default: models/default)")
     d.add_argument("--source", default="sim:room", help="sim[:SCENE[:TRAJ]], a video or a folder")
     d.add_argument("--max-frames", type=int, default=150)
+    d.add_argument("--track-refine", default="rotation", choices=(*TRACK_MODES, "off"), help="as in run")
     d.set_defaults(fn=cmd_demo)
     return p
 

@@ -4,18 +4,20 @@ Per frame pair: Shi-Tomasi corners of the previous frame tracked into the
 current one (pyramidal Lucas-Kanade, forward-backward checked), lifted to 3D
 with the model's own depth of the previous frame, then a few Gauss-Newton
 steps on their reprojection error in the current frame with the model's
-pose as a prior. The model's depth is wrong by tens of percent (more on
-streets than in rooms), so each point's depth is a noise term, not a fact:
-its 2x2 pixel covariance is ``sigma_px^2 I + (depth_rel z)^2 j j^T`` with
-``j = d uv / d z``, which is zero for a pure rotation. Rotation comes out of
-the tracks almost regardless of the depth; translation only as far as the
-depth can be trusted.
+pose as a prior. The model's depth is wrong by tens of percent, and the
+error has structure (streets worst), so each point's depth is a noise
+term, not a fact: its 2x2 pixel covariance is
+``sigma_px^2 I + (depth_rel z)^2 j j^T`` with ``j = d uv / d z`` (zero for a
+pure rotation), fixed at the model's pose for the whole solve (re-evaluated
+at each iterate, a larger translation widens every covariance and looks
+cheaper: the solve ran away by degrees). ``depth_rel`` 8, chosen on
+training-range sequences: at 1 the street depth's structured error leaked
+into a steady yaw drift (0.06 deg/frame); from 4 up the rotation comes out
+of the epipolar geometry and the depth only breaks ties.
 
-The prior on the model's translation is loose along its own direction: the
-model's step *length* is its weakest output (a third of the truth on
-held-out drives, where its depth is about right), and a tight length prior
-left that radial flow to be explained by a yaw (a steady 0.09 deg/frame
-drift on street sequences).
+The prior on the model's translation is loose along its own direction (its
+step *length* is its weakest output: a third of the truth on held-out
+drives) and tight across it.
 
 Modes: ``rotation`` keeps the refined rotation and the model's translation;
 ``direction`` also the refined translation direction, at the model's step
@@ -53,7 +55,7 @@ class TrackConfig:
     levels: int = 3
     fb_px: float = 0.5
     sigma_px: float = 0.5
-    depth_rel: float = 1.0
+    depth_rel: float = 8.0
     prior_rot_rad: float = 0.012
     prior_trans_rel: float = 0.3
     prior_trans_m: float = 0.005
@@ -148,14 +150,18 @@ def refine_step(
         rv, tv = x[:3], x[3:]
         uv, J = cv2.projectPoints(X, rv, tv, K, None)
         uv, J = uv.reshape(-1, 2), J[:, :6].reshape(-1, 2, 6)  # [N, 2], [N, 2, 6]
-        eps = 1e-3
-        uv_z = cv2.projectPoints(X * (1 + eps), rv, tv, K, None)[0].reshape(-1, 2)
-        jz = (uv_z - uv) / (eps * z[:, None])  # [N, 2] d uv / d z
+        if it == 0:
+            # The depth's share of each point's covariance is fixed at the model's
+            # pose: re-evaluated at every iterate, a larger translation would
+            # widen every covariance and so look cheaper (the solve ran away).
+            eps = 1e-3
+            uv_z = cv2.projectPoints(X * (1 + eps), rv, tv, K, None)[0].reshape(-1, 2)
+            jz = (uv_z - uv) / (eps * z[:, None])  # [N, 2] d uv / d z
+            # C = sigma^2 I + s_z^2 j j^T, inverted by Sherman-Morrison:
+            # C^-1 = (I - kappa j j^T) / sigma^2, kappa = s_z^2 / (sigma^2 + s_z^2 |j|^2)
+            s2 = (cfg.depth_rel * z) ** 2  # [N] the depth's variance
+            kappa = s2 / (cfg.sigma_px**2 + s2 * (jz * jz).sum(1))  # [N]
         r = uv - b  # [N, 2]
-        # C = sigma^2 I + s_z^2 j j^T, inverted by Sherman-Morrison:
-        # C^-1 = (I - kappa j j^T) / sigma^2, kappa = s_z^2 / (sigma^2 + s_z^2 |j|^2)
-        s2 = (cfg.depth_rel * z) ** 2  # [N] the depth's variance
-        kappa = s2 / (cfg.sigma_px**2 + s2 * (jz * jz).sum(1))  # [N]
         jr = (jz * r).sum(1)  # [N]
         m2 = ((r * r).sum(1) - kappa * jr**2) / cfg.sigma_px**2  # [N] squared Mahalanobis residual
         if it == 0:

@@ -28,7 +28,8 @@ def test_run_on_video_writes_all_outputs(tiny_package, video, tmp_path, capsys):
     assert rc == 0
     s = json.loads((out / "summary.json").read_text())
     assert s["frames"] == 20 and s["status"] == "completed" and s["fps"] > 0
-    assert set(s["latency_ms"]) == {"encoder", "decoder_step", "dense_head", "refiner"}
+    assert set(s["latency_ms"]) == {"encoder", "decoder_step", "dense_head", "refiner", "tracks"}
+    assert s["track_refine"] == "rotation"  # run's default
     ts, T = read_tum(out / "trajectory_tum.txt")
     assert len(ts) == 20 and np.all(np.diff(ts) > 0)
     np.testing.assert_allclose(ts[1] - ts[0], 1 / 15, atol=1e-3)  # container timestamps
@@ -39,8 +40,9 @@ def test_run_on_video_writes_all_outputs(tiny_package, video, tmp_path, capsys):
     # a confidence below the threshold everywhere: an (almost) empty map, said plainly
     out2 = tmp_path / "strict"
     argv = ["run", str(video), "--model", str(tiny_package), "--out", str(out2), "--max-frames", "4", "--conf", "1.01"]
-    assert main(argv) == 0
+    assert main([*argv, "--track-refine", "off"]) == 0
     s2 = json.loads((out2 / "summary.json").read_text())
+    assert s2["track_refine"] is None and "tracks" not in s2["latency_ms"]
     assert s2["map_confident_fraction"] == 0 and s2["map_points"] == 0 and "lower --conf" in s2["warning"]
     assert "lower --conf" in capsys.readouterr().err
     # pose-only with the track refinement: the depth is computed, no map is written
@@ -76,7 +78,8 @@ def test_run_on_shared_real_video(tiny_package, shared_dir, tmp_path):
         == 0
     )
     s = json.loads((out / "summary.json").read_text())
-    assert s["frames"] == 12 and "dense_head" not in s["latency_ms"] and s["map_points"] == 0
+    # pose-only writes no map; the default track refinement still needs the depth
+    assert s["frames"] == 12 and {"dense_head", "tracks"} <= set(s["latency_ms"]) and s["map_points"] == 0
 
 
 def test_sigterm_mid_run_leaves_valid_files(tiny_package, tmp_path, frames):
