@@ -1,6 +1,7 @@
 """How much should the track refinement trust the model's depth? Mean ATE /
-RPE_t / RPE_r over five training-range sequences (seeds 500 + 100 k, one per
-held-out kind; the held-out table's seeds start at 1,000,000) for each
+RPE_t / RPE_r over five validation sequences (seeds 500 + 100 k, one per
+held-out kind: outside the default's training seeds, 500,000-999,999, and
+the held-out range, 1,000,000+) for each
 ``depth_rel`` and mode, against the bare model. The shipped
 ``TrackConfig.depth_rel`` was chosen from this table, not from the held-out
 one. models/MODEL_CARD.md, "Session 7", has the figures.
