@@ -793,9 +793,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--dense-every", type=int, default=1)
     r.add_argument(
         "--track-refine",
-        default="rotation",
+        default="direction",
         choices=(*TRACK_MODES, "off"),
-        help="correct each pose with KLT tracks on the model's depth (default rotation; off: the model's poses as "
+        help="correct each pose with KLT tracks on the model's depth (default direction; off: the model's poses as "
         "they are; see models/MODEL_CARD.md)",
     )
     r.add_argument("--max-frames", type=int, default=None)
@@ -988,7 +988,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--model", default=None, help="model package (default: models/default)")
     d.add_argument("--source", default="sim:room", help="sim[:SCENE[:TRAJ]], a video or a folder")
     d.add_argument("--max-frames", type=int, default=150)
-    d.add_argument("--track-refine", default="rotation", choices=(*TRACK_MODES, "off"), help="as in run")
+    d.add_argument("--track-refine", default="direction", choices=(*TRACK_MODES, "off"), help="as in run")
     d.set_defaults(fn=cmd_demo)
     return p
 

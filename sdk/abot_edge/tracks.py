@@ -57,7 +57,7 @@ class TrackConfig:
     sigma_px: float = 0.5
     depth_rel: float = 8.0
     prior_rot_rad: float = 0.012
-    prior_trans_rel: float = 0.3
+    prior_trans_rel: float = 0.05
     prior_trans_m: float = 0.005
     prior_length_rel: float = 3.0
     gate: float = 6.0
@@ -145,29 +145,32 @@ def refine_step(
     s_across = cfg.prior_trans_rel * step + cfg.prior_trans_m
     s_along = cfg.prior_length_rel * step + cfg.prior_trans_m
     I_m[3:, 3:] = (np.eye(3) - along) / s_across**2 + along / s_along**2
-    x, keep = x_m.copy(), None
-    for it in range(cfg.iterations):
-        rv, tv = x[:3], x[3:]
-        uv, J = cv2.projectPoints(X, rv, tv, K, None)
-        uv, J = uv.reshape(-1, 2), J[:, :6].reshape(-1, 2, 6)  # [N, 2], [N, 2, 6]
-        if it == 0:
-            # The depth's share of each point's covariance is fixed at the model's
-            # pose: re-evaluated at every iterate, a larger translation would
-            # widen every covariance and so look cheaper (the solve ran away).
-            eps = 1e-3
-            uv_z = cv2.projectPoints(X * (1 + eps), rv, tv, K, None)[0].reshape(-1, 2)
-            jz = (uv_z - uv) / (eps * z[:, None])  # [N, 2] d uv / d z
-            # C = sigma^2 I + s_z^2 j j^T, inverted by Sherman-Morrison:
-            # C^-1 = (I - kappa j j^T) / sigma^2, kappa = s_z^2 / (sigma^2 + s_z^2 |j|^2)
-            s2 = (cfg.depth_rel * z) ** 2  # [N] the depth's variance
-            kappa = s2 / (cfg.sigma_px**2 + s2 * (jz * jz).sum(1))  # [N]
-        r = uv - b  # [N, 2]
+    # The depth's share of each point's covariance is fixed at the model's pose:
+    # re-evaluated at every iterate, a larger translation would widen every
+    # covariance and so look cheaper (the solve ran away).
+    uv, _ = cv2.projectPoints(X, x_m[:3], x_m[3:], K, None)
+    eps = 1e-3
+    uv_z = cv2.projectPoints(X * (1 + eps), x_m[:3], x_m[3:], K, None)[0].reshape(-1, 2)
+    jz = (uv_z - uv.reshape(-1, 2)) / (eps * z[:, None])  # [N, 2] d uv / d z
+    # C = sigma^2 I + s_z^2 j j^T, inverted by Sherman-Morrison:
+    # C^-1 = (I - kappa j j^T) / sigma^2, kappa = s_z^2 / (sigma^2 + s_z^2 |j|^2)
+    s2 = (cfg.depth_rel * z) ** 2  # [N] the depth's variance
+    kappa = s2 / (cfg.sigma_px**2 + s2 * (jz * jz).sum(1))  # [N]
+
+    def mahalanobis2(x):
+        uv, J = cv2.projectPoints(X, x[:3], x[3:], K, None)
+        r = uv.reshape(-1, 2) - b  # [N, 2]
         jr = (jz * r).sum(1)  # [N]
-        m2 = ((r * r).sum(1) - kappa * jr**2) / cfg.sigma_px**2  # [N] squared Mahalanobis residual
-        if it == 0:
-            keep = m2 < (4 * cfg.gate) ** 2
-            if keep.sum() < cfg.min_tracks:
-                return T_prev_cur, info
+        return ((r * r).sum(1) - kappa * jr**2) / cfg.sigma_px**2, r, jr, J[:, :6].reshape(-1, 2, 6)
+
+    m2, *_ = mahalanobis2(x_m)
+    keep = m2 < (4 * cfg.gate) ** 2  # mistracks, judged at the model's pose
+    if keep.sum() < cfg.min_tracks:
+        return T_prev_cur, info
+
+    x = x_m.copy()
+    for _ in range(cfg.iterations):
+        m2, r, jr, J = mahalanobis2(x)
         w = np.where(m2 < cfg.gate**2, 1.0, cfg.gate / np.sqrt(np.maximum(m2, 1e-12))) * keep  # [N] Huber
         Jj = np.einsum("nki,nk->ni", J, jz)  # [N, 6]
         Jw = (J * w[:, None, None]).reshape(-1, 6)  # [2N, 6]

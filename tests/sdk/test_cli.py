@@ -29,7 +29,7 @@ def test_run_on_video_writes_all_outputs(tiny_package, video, tmp_path, capsys):
     s = json.loads((out / "summary.json").read_text())
     assert s["frames"] == 20 and s["status"] == "completed" and s["fps"] > 0
     assert set(s["latency_ms"]) == {"encoder", "decoder_step", "dense_head", "refiner", "tracks"}
-    assert s["track_refine"] == "rotation"  # run's default
+    assert s["track_refine"] == "direction"  # run's default
     ts, T = read_tum(out / "trajectory_tum.txt")
     assert len(ts) == 20 and np.all(np.diff(ts) > 0)
     np.testing.assert_allclose(ts[1] - ts[0], 1 / 15, atol=1e-3)  # container timestamps
