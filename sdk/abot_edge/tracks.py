@@ -17,13 +17,16 @@ of the epipolar geometry and the depth only breaks ties.
 
 The prior on the model's translation is loose along its own direction (its
 step *length* is its weakest output: a third of the truth on held-out
-drives) and tight across it.
+drives) and tight across it (0.05 x the step, also chosen on validation
+sequences: at 0.3 a lateral slip of the translation traded against yaw and
+left street walks drifting).
 
-Modes: ``rotation`` keeps the refined rotation and the model's translation;
-``direction`` also the refined translation direction, at the model's step
-length; ``full`` the refined translation too (right where the depth is:
-rooms seen from a distance, fields; wrong on streets). The held-out figures
-per mode are in ``models/MODEL_CARD.md``. numpy + OpenCV only.
+Modes: ``rotation`` keeps the refined rotation and the model's translation
+(in the previous frame); ``direction`` the refined translation direction at
+the model's step length (``run``'s default: the best of the three on the
+validation and the held-out means); ``full`` the refined translation too
+(right where the depth is: fields, rooms seen from a distance; wrong on
+streets). The figures per mode are in ``models/MODEL_CARD.md``. numpy + OpenCV only.
 """
 
 from __future__ import annotations
