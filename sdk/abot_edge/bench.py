@@ -111,10 +111,7 @@ def run_bench(
     for i in range(warmup):
         rec.step(data[i])
     rec.reset()
-    for b in (rec._enc, rec._dec, rec._dense, rec._ref):
-        if b is not None:
-            b.ms_total, b.calls = 0.0, 0
-    rec._track_ms, rec._track_calls = 0.0, 0
+    rec.reset_latency()
     gc.collect()
     if heap:
         import tracemalloc

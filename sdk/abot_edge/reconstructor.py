@@ -287,6 +287,13 @@ class StreamingReconstructor:
     def __exit__(self, *exc) -> None:
         self.close()
 
+    def reset_latency(self) -> None:
+        """Start the per-stage timers of ``graph_latency_ms`` again (after a warm-up)."""
+        for b in (self._enc, self._dec, self._dense, self._ref):
+            if b is not None:
+                b.ms_total, b.calls = 0.0, 0
+        self._track_ms, self._track_calls = 0.0, 0
+
     def graph_latency_ms(self) -> dict[str, float]:
         out = {}
         for name, b in (

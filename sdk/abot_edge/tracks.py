@@ -148,32 +148,34 @@ def refine_step(
     s_across = cfg.prior_trans_rel * step + cfg.prior_trans_m
     s_along = cfg.prior_length_rel * step + cfg.prior_trans_m
     I_m[3:, 3:] = (np.eye(3) - along) / s_across**2 + along / s_along**2
+
+    def project(x):
+        uv, J = cv2.projectPoints(X, x[:3], x[3:], K, None)
+        return uv.reshape(-1, 2), J[:, :6].reshape(-1, 2, 6)  # [N, 2], [N, 2, 6]
+
     # The depth's share of each point's covariance is fixed at the model's pose:
     # re-evaluated at every iterate, a larger translation would widen every
     # covariance and so look cheaper (the solve ran away).
-    uv, _ = cv2.projectPoints(X, x_m[:3], x_m[3:], K, None)
+    uv, J = project(x_m)
     eps = 1e-3
     uv_z = cv2.projectPoints(X * (1 + eps), x_m[:3], x_m[3:], K, None)[0].reshape(-1, 2)
-    jz = (uv_z - uv.reshape(-1, 2)) / (eps * z[:, None])  # [N, 2] d uv / d z
+    jz = (uv_z - uv) / (eps * z[:, None])  # [N, 2] d uv / d z
     # C = sigma^2 I + s_z^2 j j^T, inverted by Sherman-Morrison:
     # C^-1 = (I - kappa j j^T) / sigma^2, kappa = s_z^2 / (sigma^2 + s_z^2 |j|^2)
     s2 = (cfg.depth_rel * z) ** 2  # [N] the depth's variance
     kappa = s2 / (cfg.sigma_px**2 + s2 * (jz * jz).sum(1))  # [N]
-
-    def mahalanobis2(x):
-        uv, J = cv2.projectPoints(X, x[:3], x[3:], K, None)
-        r = uv.reshape(-1, 2) - b  # [N, 2]
-        jr = (jz * r).sum(1)  # [N]
-        return ((r * r).sum(1) - kappa * jr**2) / cfg.sigma_px**2, r, jr, J[:, :6].reshape(-1, 2, 6)
-
-    m2, *_ = mahalanobis2(x_m)
-    keep = m2 < (4 * cfg.gate) ** 2  # mistracks, judged at the model's pose
-    if keep.sum() < cfg.min_tracks:
-        return T_prev_cur, info
-
+    keep = None
     x = x_m.copy()
-    for _ in range(cfg.iterations):
-        m2, r, jr, J = mahalanobis2(x)
+    for it in range(cfg.iterations):
+        if it:
+            uv, J = project(x)
+        r = uv - b  # [N, 2]
+        jr = (jz * r).sum(1)  # [N]
+        m2 = ((r * r).sum(1) - kappa * jr**2) / cfg.sigma_px**2  # [N] squared Mahalanobis residual
+        if keep is None:
+            keep = m2 < (4 * cfg.gate) ** 2  # mistracks, judged at the model's pose
+            if keep.sum() < cfg.min_tracks:
+                return T_prev_cur, info
         w = np.where(m2 < cfg.gate**2, 1.0, cfg.gate / np.sqrt(np.maximum(m2, 1e-12))) * keep  # [N] Huber
         Jj = np.einsum("nki,nk->ni", J, jz)  # [N, 6]
         Jw = (J * w[:, None, None]).reshape(-1, 6)  # [2N, 6]
