@@ -18,6 +18,7 @@ from abot_edge.se3 import compose_steps, make_T, relative_steps, so3_log
 from .sim import SimCamera
 
 HELDOUT_SEED_BASE = 1_000_000
+TRAIN_SEEDS = (500_000, 1_000_000)  # the default's clips (models/MODEL_CARD.md)
 HELDOUT = (
     ("street", "drive"),
     ("room", "handheld"),
@@ -224,7 +225,13 @@ def heldout_table(
     refiner: bool = True,
     fps: float = 15.0,
     track_refine: str | None = None,
+    seed_base: int = HELDOUT_SEED_BASE,
 ) -> dict:
+    """Sequence ``k``'s seed ``s`` is ``seed_base + 100 k + s``; the published
+    table is the default ``sequences`` from ``HELDOUT_SEED_BASE``. A lower
+    base scores other seeds (validation: 500 is outside both ranges)."""
+    if seed_base < TRAIN_SEEDS[1] and seed_base + 100 * len(sequences) > TRAIN_SEEDS[0]:
+        raise ValueError(f"{seed_base=} overlaps the training seeds {TRAIN_SEEDS}; pick one outside them")
     rows = []
     for k, (scene, traj) in enumerate(sequences):
         for s in range(seeds):
@@ -234,7 +241,7 @@ def heldout_table(
                     scene,
                     traj,
                     n_frames,
-                    HELDOUT_SEED_BASE + 100 * k + s,
+                    seed_base + 100 * k + s,
                     vo=vo,
                     recon_every=recon_every,
                     refiner=refiner,
@@ -261,6 +268,8 @@ def heldout_table(
         "units": load_package(model_dir, verify_checksums=False).units,
         "refiner": refiner,
         "track_refine": track_refine,
+        "seed_base": seed_base,
+        "sequences": [f"{sc}:{tr}" for sc, tr in sequences],
         "rows": rows,
         "mean": mean,
         "model_beats_constant_velocity": beats_cv,

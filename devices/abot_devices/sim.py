@@ -405,6 +405,7 @@ def real_trajectory(
     ``start_fraction``; ping-pong when the rest is shorter than ``n`` frames),
     moved to start in the scene's free area, scaled to fit it, with OpenCV
     camera axes."""
+    from abot_edge.se3 import interpolate_poses
     from abot_edge.trajectory import read_trajectory
 
     if name not in REAL:
@@ -422,7 +423,9 @@ def real_trajectory(
     if want[-1] > ts[-1]:  # ping-pong in time
         ph = (want - ts[0]) % (2 * span)
         want = ts[0] + np.where(ph > span, 2 * span - ph, ph)
-    T = T[np.clip(np.searchsorted(ts, want), 0, len(ts) - 1)]
+    # interpolated, not the nearest sample: KITTI's 10 Hz poses sampled at 15 fps
+    # gave every third step zero length (and the next one double)
+    T = interpolate_poses(ts, T, want)
     out = np.tile(np.eye(4), (n, 1, 1))
     if fmt == "kitti":
         R, p = _KITTI_TO_ENU @ T[:, :3, :3], T[:, :3, 3] @ _KITTI_TO_ENU.T

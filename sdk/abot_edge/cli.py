@@ -674,9 +674,24 @@ def cmd_heldout(args) -> int:
         recon_every=args.recon_every,
         refiner=not args.no_refiner,
         fps=args.fps,
-        track_refine=args.track_refine,
+        track_refine=None if args.track_refine == "off" else args.track_refine,
+        seed_base=args.seed_base,
+        **({"sequences": _sequences(args.sequences)} if args.sequences else {}),
     )
     return _emit(res, args.out)
+
+
+def _sequences(spec: str) -> list[tuple[str, str]]:
+    """``SCENE:TRAJECTORY[,...]`` (a trajectory may hold colons: ``street:real:kitti00@60``)."""
+    from abot_devices.sim import SCENES
+
+    out = []
+    for item in filter(None, (x.strip() for x in spec.split(","))):
+        scene, _, traj = item.partition(":")
+        if scene not in SCENES or not traj:
+            raise InputError(f"--sequences item {item!r}: expected SCENE:TRAJECTORY, SCENE one of {sorted(SCENES)}")
+        out.append((scene, traj))
+    return out
 
 
 def cmd_bench(args) -> int:
@@ -693,7 +708,7 @@ def cmd_bench(args) -> int:
         heap=args.heap,
         with_torch=not args.no_torch,
         checkpoint=args.checkpoint,
-        track_refine=args.track_refine,
+        track_refine=None if args.track_refine == "off" else args.track_refine,
     )
     return _emit(res, args.out)
 
@@ -945,7 +960,20 @@ def build_parser() -> argparse.ArgumentParser:
     ho.add_argument("--fps", type=float, default=15.0, help="camera rate (the published table is at 15)")
     ho.add_argument("--no-refiner", action="store_true", help="run the package without its refiner (ablation)")
     ho.add_argument("--recon-every", type=int, default=0, help="also score dense points every N-th frame")
-    ho.add_argument("--track-refine", default=None, choices=TRACK_MODES, help="the SDK's KLT track refinement")
+    ho.add_argument(
+        "--track-refine", default=None, choices=(*TRACK_MODES, "off"), help="the SDK's KLT track refinement"
+    )
+    ho.add_argument(
+        "--sequences",
+        default=None,
+        help="SCENE:TRAJECTORY,... instead of the published five kinds (e.g. street:real:kitti00@60)",
+    )
+    ho.add_argument(
+        "--seed-base",
+        type=int,
+        default=1_000_000,
+        help="sequence k, seed s -> SEED_BASE + 100 k + s (default: the held-out range; 500: validation)",
+    )
     ho.add_argument("--out", default=None)
     ho.set_defaults(fn=cmd_heldout)
 
@@ -960,7 +988,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--no-torch", action="store_true", help="skip the torch baselines")
     b.add_argument("--checkpoint", default=None, help="the package's source checkpoint (for the torch baselines)")
     b.add_argument("--heap", action="store_true", help="also track the Python heap (tracemalloc; slower)")
-    b.add_argument("--track-refine", default=None, choices=TRACK_MODES)
+    b.add_argument("--track-refine", default=None, choices=(*TRACK_MODES, "off"))
     b.add_argument("--out", default=None, help="also write the JSON here")
     b.set_defaults(fn=cmd_bench)
 

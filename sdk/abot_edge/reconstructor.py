@@ -37,7 +37,9 @@ class FrameResult:
     ``points_world`` ``[H, W, 3]``; ``image`` ``[H, W, 3]`` the model input;
     ``descriptor`` ``[D]`` float32 mean of the encoder's patch tokens (place
     recognition, when asked for); ``tracks`` the track refinement's
-    ``{tracks, used, rot_change_deg}`` (when it ran).
+    ``{tracks, used, rot_change_deg, T_model, focal_px}`` (when it ran:
+    ``T_model`` the model's own ``T_prev_cur`` before it, ``focal_px`` the
+    focal fitted to the previous frame's points that it used).
     """
 
     index: int
@@ -391,7 +393,9 @@ class StreamingReconstructor:
             gray = to_gray_u8(frame)
             if T_prev_cur is not None and self._track_prev is not None:
                 g_prev, z_prev, f_prev = self._track_prev
-                T_prev_cur, track_info = refine_step(g_prev, gray, z_prev, f_prev, T_prev_cur, self.track_cfg)
+                T_model = T_prev_cur
+                T_prev_cur, track_info = refine_step(g_prev, gray, z_prev, f_prev, T_model, self.track_cfg)
+                track_info.update(T_model=T_model, focal_px=f_prev)
                 self.stats["track_fallbacks"] += int(track_info["used"] == 0)
             lat["tracks"] = (time.perf_counter() - t0) * 1e3
             self._track_ms += lat["tracks"]

@@ -84,6 +84,24 @@ def compose_steps(T_first: np.ndarray, steps: np.ndarray) -> np.ndarray:
     return np.stack(out)
 
 
+def interpolate_poses(ts: np.ndarray, T: np.ndarray, want: np.ndarray) -> np.ndarray:
+    """Poses ``[N, 4, 4]`` stamped ``ts`` (increasing) sampled at the times
+    ``want``: positions linearly, rotations along the geodesic between the two
+    neighbouring poses; clamped to the first / last pose outside ``ts``."""
+    ts, T, want = np.asarray(ts, np.float64), np.asarray(T, np.float64), np.asarray(want, np.float64)
+    out = np.tile(np.eye(4), (len(want), 1, 1))
+    if len(ts) == 1:
+        out[:] = T[0]
+        return out
+    i = np.clip(np.searchsorted(ts, want, side="right") - 1, 0, len(ts) - 2)
+    a = np.clip((want - ts[i]) / np.maximum(ts[i + 1] - ts[i], 1e-12), 0.0, 1.0)
+    for k, (j, f) in enumerate(zip(i, a, strict=True)):
+        R0, R1 = T[j, :3, :3], T[j + 1, :3, :3]
+        out[k, :3, :3] = R0 @ so3_exp(f * so3_log(R0.T @ R1))
+        out[k, :3, 3] = (1 - f) * T[j, :3, 3] + f * T[j + 1, :3, 3]
+    return out
+
+
 def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     """``T [4, 4]``, points ``[..., 3]`` -> ``[..., 3]`` (float32 out for maps)."""
     R, t = T[:3, :3].astype(np.float32), T[:3, 3].astype(np.float32)

@@ -50,20 +50,20 @@ class TrackConfig:
     threshold on the Mahalanobis residual; tracks beyond ``4 x gate`` at the
     model pose are dropped as mistracks."""
 
-    mode: str = "rotation"
+    mode: str = "direction"
     max_corners: int = 400
     quality: float = 0.01
     min_distance_px: int = 5
     window_px: int = 15
     levels: int = 3
     fb_px: float = 0.5
-    sigma_px: float = 0.5
+    sigma_px: float = 1.0
     depth_rel: float = 8.0
     prior_rot_rad: float = 0.012
     prior_trans_rel: float = 0.05
     prior_trans_m: float = 0.005
     prior_length_rel: float = 3.0
-    gate: float = 6.0
+    gate: float = 3.0
     iterations: int = 6
     min_tracks: int = 12
 

@@ -92,3 +92,13 @@ def test_heldout_with_track_refinement_reports_it(tiny_package):
     assert res["track_refine"] == "rotation" and 0 <= row["track_fallbacks"] <= 7
     assert "tracks" in row["latency_ms"] and np.isfinite(row["model"]["rpe_r"])
     assert heldout_table(tiny_package, n_frames=4, sequences=(("room", "handheld"),), vo=False)["track_refine"] is None
+
+
+def test_seed_base_moves_the_seeds_and_refuses_the_training_range(tiny_package):
+    res = heldout_table(
+        tiny_package, n_frames=4, sequences=(("room", "handheld"), ("field", "quadruped")), vo=False, seed_base=500
+    )
+    assert [r["seed"] for r in res["rows"]] == [500, 600] and res["seed_base"] == 500
+    assert res["sequences"] == ["room:handheld", "field:quadruped"]
+    with pytest.raises(ValueError, match="training seeds"):
+        heldout_table(tiny_package, n_frames=4, sequences=(("room", "handheld"),), vo=False, seed_base=499_950)

@@ -81,6 +81,11 @@ def test_real_trajectories_when_available(shared_dir):
         R = cam.poses[:, :3, :3]
         assert np.abs(R @ R.transpose(0, 2, 1) - np.eye(3)).max() < 1e-6
         assert np.linalg.norm(np.diff(cam.poses[:, :3, 3], axis=0), axis=1).sum() > 0.05, traj
+    # KITTI's poses are 10 Hz: at 15 fps the camera must still move every frame
+    # (nearest-sample lookup gave every third step zero length)
+    kitti = SimCamera("street", "real:kitti00@100", n_frames=60, shared=shared_dir).poses[:, :3, 3]
+    step = np.linalg.norm(np.diff(kitti, axis=0), axis=1)
+    assert step.min() > 0.5 * np.median(step) and step.max() < 1.5 * np.median(step)
 
 
 def test_real_trajectory_stretches_and_the_held_out_one_stays_out(shared_dir):

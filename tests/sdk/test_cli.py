@@ -233,3 +233,19 @@ def test_rerun_recording(tiny_package, tmp_path):
     )
     data = rrd.read_bytes()
     assert data[:4] == b"RRF2" and len(data) > 10_000  # rerun's file magic; images and points inside
+
+
+def test_heldout_cli_takes_sequences_and_a_seed_base(tiny_package, tmp_path, capsys):
+    out = tmp_path / "h.json"
+    argv = ["heldout", "--model", str(tiny_package), "--frames", "4", "--no-vo", "--track-refine", "off"]
+    assert (
+        main([*argv, "--sequences", "room:handheld, field:real:fr1_xyz@2", "--seed-base", "500", "--out", str(out)])
+        == 0
+    )
+    res = json.loads(out.read_text())
+    assert res["sequences"] == ["room:handheld", "field:real:fr1_xyz@2"] and res["track_refine"] is None
+    assert [r["seed"] for r in res["rows"]] == [500, 600] and [r["trajectory"] for r in res["rows"]][
+        1
+    ] == "real:fr1_xyz@2"
+    assert main([*argv, "--sequences", "moon:drive"]) == 2
+    assert "SCENE:TRAJECTORY" in capsys.readouterr().err

@@ -75,3 +75,14 @@ def test_relative_steps_recompose_the_trajectory():
     back = PoseChain()
     np.testing.assert_allclose([back.push(s) for s in S][-1], T[-1], atol=1e-9)
     np.testing.assert_allclose(compose_steps(T[0], S), np.stack(T), atol=1e-9)  # its inverse
+
+
+def test_interpolate_poses_follows_the_geodesic_and_clamps():
+    from abot_edge.se3 import interpolate_poses, make_T, so3_exp, so3_log
+
+    w = np.array([0.1, -0.4, 0.3])
+    T = np.stack([make_T(np.eye(3), [0, 0, 0]), make_T(so3_exp(w), [2.0, -1.0, 4.0])])
+    out = interpolate_poses([1.0, 3.0], T, [0.0, 1.0, 1.5, 3.0, 9.0])
+    assert all(np.allclose(out[k], T[0]) for k in (0, 1)) and all(np.allclose(out[k], T[1]) for k in (3, 4))
+    assert np.allclose(so3_log(out[2, :3, :3]), 0.25 * w) and np.allclose(out[2, :3, 3], [0.5, -0.25, 1.0])
+    assert np.allclose(out[2, :3, :3] @ out[2, :3, :3].T, np.eye(3))

@@ -86,6 +86,8 @@ def test_reconstructor_track_refine_pose_only(tiny_package):
         assert "tracks" in out[1].latency_ms and "tracks" in rec.graph_latency_ms()
         for r, T in zip(out[1:], base[1:], strict=True):
             assert np.array_equal(r.T_prev_cur[:3, 3], T[:3, 3])
+            assert np.array_equal(r.tracks["T_model"], T)  # the model's own step, before the tracks
+            assert r.tracks["focal_px"] > 0 or r.tracks["used"] == 0
         rec.reset()
         assert rec.step(imgs[0]).tracks is None and rec.step(imgs[1]).tracks is not None
     with StreamingReconstructor(tiny_package, dense_every=3, track_refine="direction") as rec:
