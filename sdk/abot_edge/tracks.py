@@ -19,14 +19,18 @@ The prior on the model's translation is loose along its own direction (its
 step *length* is its weakest output: a third of the truth on held-out
 drives) and tight across it (0.05 x the step, also chosen on validation
 sequences: at 0.3 a lateral slip of the translation traded against yaw and
-left street walks drifting).
+left street walks drifting). ``sigma_px`` 1 and ``gate`` 3 (session 8, the
+same validation sets plus recorded motion): at 0.5 px / 6 the street walks'
+tracks pulled the translation direction off (RPE_t 0.016 -> 0.023 on
+validation street walks; 0.013-0.020 now, level with the bare model).
 
 Modes: ``rotation`` keeps the refined rotation and the model's translation
 (in the previous frame); ``direction`` the refined translation direction at
 the model's step length (``run``'s default: the best of the three on the
 validation and the held-out means); ``full`` the refined translation too
-(right where the depth is: fields, rooms seen from a distance; wrong on
-streets). The figures per mode are in ``models/MODEL_CARD.md``. numpy + OpenCV only.
+(right where the depth is: fields, rooms seen from a distance, and on
+recorded motion that changes speed, where the model's own step length does
+not follow; wrong on the simulator's fast constant-speed drives). The figures per mode are in ``models/MODEL_CARD.md``. numpy + OpenCV only.
 """
 
 from __future__ import annotations
