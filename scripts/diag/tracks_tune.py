@@ -10,7 +10,7 @@ and the held-out range (1,000,000+):
 
 Phase 1 streams each sequence once through the package with the shipped
 track refinement and caches, per frame, the model-resolution gray image,
-the model's depth, its own step (``FrameResult.tracks["T_model"]``) and the
+the model's depth and confidence, its own step (``FrameResult.tracks["T_model"]``) and the
 focal the refinement used (``--cache``, npz per sequence). Phase 2 re-runs
 ``refine_step`` offline for every setting (about 15 s per setting and set on
 two cores), so a grid costs minutes instead of hours. Prints mean ATE /
@@ -55,17 +55,25 @@ SETTINGS = {
 
 def dump(model: str, scene: str, traj: str, seed: int, n: int, path: Path) -> None:
     cam = SimCamera(scene, traj, n_frames=n, seed=seed)
-    gray, z, steps, focal = [], [], [np.eye(4)], [np.nan]
+    gray, z, conf, steps, focal = [], [], [], [np.eye(4)], [np.nan]
     with StreamingReconstructor(model, keep_image=True, dense_every=1, track_refine="direction") as rec:
         for f in cam:
             r = rec.step(f.image, timestamp=f.t_ns * 1e-9)
             gray.append(to_gray_u8(r.image))
             z.append(r.points_cam[..., 2].astype(np.float16))
+            conf.append(r.conf.astype(np.float16))
             if r.tracks is not None:
                 steps.append(r.tracks["T_model"])
                 focal.append(r.tracks["focal_px"])
     np.savez_compressed(
-        path, times=cam.times, gt=cam.poses, model=np.stack(steps), gray=np.stack(gray), z=np.stack(z), focal=focal
+        path,
+        times=cam.times,
+        gt=cam.poses,
+        model=np.stack(steps),
+        gray=np.stack(gray),
+        z=np.stack(z),
+        conf=np.stack(conf),
+        focal=focal,
     )
 
 

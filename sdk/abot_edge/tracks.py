@@ -19,10 +19,13 @@ The prior on the model's translation is loose along its own direction (its
 step *length* is its weakest output: a third of the truth on held-out
 drives) and tight across it (0.05 x the step, also chosen on validation
 sequences: at 0.3 a lateral slip of the translation traded against yaw and
-left street walks drifting). ``sigma_px`` 1 and ``gate`` 3 (session 8, the
-same validation sets plus recorded motion): at 0.5 px / 6 the street walks'
-tracks pulled the translation direction off (RPE_t 0.016 -> 0.023 on
-validation street walks; 0.013-0.020 now, level with the bare model).
+left street walks drifting). ``sigma_px`` 1 with ``gate`` 3 (session 8,
+validation): the same pixel thresholds as session 7's 0.5 px / 6, but the
+tracks weigh a quarter as much against the prior. Their errors are
+correlated (one texture, one lens), so as independent 0.5-px measurements
+they outvoted the model on street walks, where the parallax is small
+(validation RPE_t 0.016 / 0.023 / 0.028 -> 0.013 / 0.019 / 0.020, level
+with the bare model).
 
 Modes: ``rotation`` keeps the refined rotation and the model's translation
 (in the previous frame); ``direction`` the refined translation direction at
@@ -30,7 +33,8 @@ the model's step length (``run``'s default: the best of the three on the
 validation and the held-out means); ``full`` the refined translation too
 (right where the depth is: fields, rooms seen from a distance, and on
 recorded motion that changes speed, where the model's own step length does
-not follow; wrong on the simulator's fast constant-speed drives). The figures per mode are in ``models/MODEL_CARD.md``. numpy + OpenCV only.
+not follow; wrong on the simulator's fast constant-speed drives). The
+figures per mode are in ``models/MODEL_CARD.md``. numpy + OpenCV only.
 """
 
 from __future__ import annotations
