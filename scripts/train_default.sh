@@ -10,7 +10,8 @@
 #   IM   stage I again from II's EMA with metric outputs (--units metric: metres, losses in the clip unit),
 #        stopped at 1050 of a 1500-step schedule and resumed to the end (the same as one run to 1500)
 #   IIM  stage II on IM's raw weights: fresh refiner, composition loss
-#   IIIM stage III on IIM's EMA: the confidence branch only (the shipped default)
+#   IIIM stage III on IIM's EMA: the confidence branch only (session 6)
+#   IIIa the same with the per-frame aligned confidence target (session 8: the shipped default)
 # THREADS (default 2) per run; the stop steps are those of the shipped model.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
@@ -41,3 +42,9 @@ train --stage III --steps 1200 --lr 3e-4 --warmup 30 --clip-len 10 --sim-fps 15 
   --mix with-real --conf-tau 0.1 --data sim:880000 --init runs/edge_metric_II/final/ema.safetensors \
   --out runs/edge_metric_III
 [ -d runs/edge_metric_III/final ] || cp -r runs/edge_metric_III/last runs/edge_metric_III/final
+# stage III again (session 8), the shipped default: the same run with the target
+# taken after one median depth scale per frame (--conf-align), as heldout scores it
+train --stage III --steps 1200 --lr 3e-4 --warmup 30 --clip-len 10 --sim-fps 15 --interval 1,2 --ema 0.99 \
+  --mix with-real --conf-tau 0.1 --conf-align --data sim:880000 --init runs/edge_metric_II/final/ema.safetensors \
+  --out runs/edge_metric_IIIa
+[ -d runs/edge_metric_IIIa/final ] || cp -r runs/edge_metric_IIIa/last runs/edge_metric_IIIa/final

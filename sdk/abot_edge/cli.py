@@ -506,6 +506,7 @@ def cmd_train(args) -> int:
         weight_decay=args.weight_decay,
         w_pose=args.w_pose,
         conf_tau=args.conf_tau,
+        conf_align=args.conf_align,
         w_flow=args.w_flow,
         ema=args.ema,
     )
@@ -915,6 +916,11 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=0.1,
         help="stage III: the confidence target is 'relative point error below this' (a weak model: raise it)",
+    )
+    t.add_argument(
+        "--conf-align",
+        action="store_true",
+        help="stage III: score that error after one median depth scale per frame (as heldout does)",
     )
     t.add_argument(
         "--ema", type=float, default=0.999, help="EMA decay of the exported weights (short fine-tunes: 0.99)"

@@ -145,7 +145,7 @@ def test_shipped_default_model_verifies_against_its_checkpoint():
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[2]
-    pkg, ckpt = root / "models" / "default", root / "runs" / "edge_metric_III" / "final" / "ema.safetensors"
+    pkg, ckpt = root / "models" / "default", root / "runs" / "edge_metric_IIIa" / "final" / "ema.safetensors"
     if not (pkg / "manifest.json").is_file():
         pytest.skip("no default model shipped")
     report = verify_package(pkg, frames=14, checkpoint=str(ckpt))

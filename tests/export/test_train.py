@@ -326,3 +326,20 @@ def test_units_is_part_of_the_config_and_checked():
     assert get_config("tiny").__class__.from_dict({**CFG.to_dict(), "units": "metric"}).units == "metric"
     with pytest.raises(ValueError, match="units"):
         CFG.with_(units="feet")
+
+
+def test_conf_target_with_a_per_frame_scale_ignores_the_frames_metric_scale():
+    """A prediction that is the truth at twice the scale in one frame and the
+    truth in the other: unaligned, only the second frame is a positive;
+    aligned per frame, both are, and an invalid pixel never is."""
+    g = torch.rand(1, 2, 4, 5, 3) + torch.tensor([0.0, 0.0, 2.0])
+    pred = g.clone()
+    pred[:, 0] *= 2.0
+    valid = torch.ones(1, 2, 4, 5)
+    valid[0, 1, 0, 0] = 0
+    sure = torch.full((1, 2, 4, 5), 12.0)  # logits: 'confident' everywhere
+    sure[0, 1, 0, 0] = -12.0
+    aligned = L.conf_loss(sure, pred, g, valid, 0.1, align=True)
+    plain = L.conf_loss(sure, pred, g, valid, 0.1)
+    assert aligned < 1e-3 < 0.3 < plain  # half the pixels are wrongly 'sure' unaligned
+    assert L.conf_loss(sure, g, g, valid, 0.1) == pytest.approx(aligned.item(), abs=1e-6)

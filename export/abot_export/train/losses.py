@@ -152,10 +152,20 @@ def normal_loss(points_pred, points_gt, valid) -> torch.Tensor:
     return ((1 - cos) * v).sum() / v.sum().clamp_min(1)
 
 
-def conf_loss(conf_logits, points_pred, points_gt, valid, tau: float = 0.1) -> torch.Tensor:
+def conf_loss(conf_logits, points_pred, points_gt, valid, tau: float = 0.1, align: bool = False) -> torch.Tensor:
     """BCE towards 'this pixel's relative point error is below tau' (0 where
-    there is no surface, e.g. sky); targets come from detached predictions."""
+    there is no surface, e.g. sky); targets come from detached predictions.
+    ``align``: the error after one median depth scale per frame (``[..., H,
+    W]`` leading dims are frames), the way ``heldout`` scores the confidence:
+    a confidence of the shape, not of the frame's metric scale."""
     with torch.no_grad():
+        if align:
+            ok = valid > 0
+            nan = torch.tensor(float("nan"), device=points_gt.device, dtype=points_gt.dtype)
+            zg = torch.where(ok, points_gt[..., 2], nan).flatten(-2).nanmedian(-1).values
+            zp = torch.where(ok, points_pred[..., 2], nan).flatten(-2).nanmedian(-1).values
+            scale = torch.nan_to_num(zg / zp.clamp_min(1e-6), nan=1.0)[..., None, None, None]
+            points_pred = points_pred * scale
         rel = (points_pred - points_gt).norm(dim=-1) / points_gt.norm(dim=-1).clamp_min(1e-3)
         target = ((rel < tau) & (valid > 0)).float()
     return F.binary_cross_entropy_with_logits(conf_logits, target)

@@ -44,6 +44,7 @@ class TrainConfig:
     w_normal: float = 0.1
     w_conf: float = 1.0
     conf_tau: float = 0.1  # stage III: a pixel is 'confident' when its relative point error is below this
+    conf_align: bool = False  # stage III: that error after one median depth scale per frame
     adjacent_only: bool = False  # the ablation without composition
     w_flow: float = 0.0  # > 0: keep stage P's motion probes on the encoder tokens as an auxiliary loss
     ema: float = 0.999
@@ -115,7 +116,7 @@ def compute_losses(model: ABotRecon, batch: dict, tc: TrainConfig, probe=None) -
     if tc.stage == "II":
         total = total + tc.w_smooth * res["smooth"]
     if tc.stage == "III":
-        res["conf"] = L.conf_loss(out["conf"].float(), pts.detach(), pts_gt, valid, tc.conf_tau)
+        res["conf"] = L.conf_loss(out["conf"].float(), pts.detach(), pts_gt, valid, tc.conf_tau, tc.conf_align)
         total = tc.w_conf * res["conf"]
     res["loss"] = total
     return res
