@@ -675,8 +675,8 @@ def cmd_heldout(args) -> int:
         recon_every=args.recon_every,
         refiner=not args.no_refiner,
         fps=args.fps,
-        track_refine=None if args.track_refine == "off" else args.track_refine,
-        seed_base=args.seed_base,
+        track_refine=_track_mode(args),
+        **({"seed_base": args.seed_base} if args.seed_base is not None else {}),
         **({"sequences": _sequences(args.sequences)} if args.sequences else {}),
     )
     return _emit(res, args.out)
@@ -709,7 +709,7 @@ def cmd_bench(args) -> int:
         heap=args.heap,
         with_torch=not args.no_torch,
         checkpoint=args.checkpoint,
-        track_refine=None if args.track_refine == "off" else args.track_refine,
+        track_refine=_track_mode(args),
     )
     return _emit(res, args.out)
 
@@ -977,7 +977,7 @@ def build_parser() -> argparse.ArgumentParser:
     ho.add_argument(
         "--seed-base",
         type=int,
-        default=1_000_000,
+        default=None,
         help="sequence k, seed s -> SEED_BASE + 100 k + s (default: the held-out range; 500: validation)",
     )
     ho.add_argument("--out", default=None)
