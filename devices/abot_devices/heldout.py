@@ -110,19 +110,38 @@ def gt_cam_points(cam: SimCamera, i: int) -> np.ndarray:
     return X
 
 
-def conf_ranking(rel_err: np.ndarray, conf: np.ndarray, fractions=(0.25, 0.5)) -> dict:
+CONF_THRESHOLDS = (0.05, 0.1, 0.2, 0.3, 0.5, 0.7)
+
+
+def conf_ranking(
+    rel_err: np.ndarray, conf: np.ndarray, fractions=(0.25, 0.5), thresholds=CONF_THRESHOLDS, good: float = 0.1
+) -> dict:
     """How well the confidence ranks pixels by their point error: the mean
     relative error of all pixels, of the most confident fraction, and of the
     best fraction by the true error (the oracle). A confidence that knows
     nothing gives ``top ~ all``; a perfect one ``top = oracle``. Pixels with
-    no true surface (sky) count as error 1 (a point there is wrong)."""
+    no true surface (sky) count as error 1 (a point there is wrong).
+
+    ``by_threshold``: what a map that keeps ``conf >= c`` (``run --conf c``)
+    gets: the fraction of pixels kept, their mean error, and the fraction of
+    them within ``good`` of the truth (key ``"c"`` as printed)."""
     e, c = np.asarray(rel_err, np.float64).ravel(), np.asarray(conf, np.float64).ravel()
     order, best = np.argsort(-c, kind="stable"), np.sort(e)
-    out = {"all": float(e.mean())}
+    out = {"all": float(e.mean()), "all_good": float((e < good).mean())}
     for f in fractions:
         n = max(1, int(round(f * len(e))))
         out[f"top{int(100 * f)}"] = float(e[order[:n]].mean())
         out[f"oracle{int(100 * f)}"] = float(best[:n].mean())
+    by = {}
+    for t in thresholds:
+        k = c >= t
+        n = int(k.sum())
+        by[f"{t:g}"] = {
+            "kept": n / max(1, len(c)),
+            "error": float(e[k].mean()) if n else None,
+            "good": float((e[k] < good).mean()) if n else None,
+        }
+    out["by_threshold"] = by
     return out
 
 
@@ -261,7 +280,19 @@ def heldout_table(
     }
     if all("recon" in r for r in rows):
         cr = [r["recon"]["conf_ranking"] for r in rows]
-        mean["model"]["conf_ranking"] = {k: float(np.mean([c[k] for c in cr])) for k in cr[0]}
+        mean["model"]["conf_ranking"] = {k: float(np.mean([c[k] for c in cr])) for k in cr[0] if k != "by_threshold"}
+        # per threshold: the mean over sequences (error and good over those that kept any pixel)
+        mean["model"]["conf_ranking"]["by_threshold"] = {
+            t: {
+                k: (
+                    None
+                    if not (v := [c["by_threshold"][t][k] for c in cr if c["by_threshold"][t][k] is not None])
+                    else float(np.mean(v))
+                )
+                for k in ("kept", "error", "good")
+            }
+            for t in cr[0]["by_threshold"]
+        }
     beats_cv = {k: mean["model"][k] < mean["constant_velocity"][k] for k in ("ate_rmse", "rpe_t", "rpe_r")}
     return {
         "model_dir": str(model_dir),

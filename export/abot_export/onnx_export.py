@@ -72,13 +72,19 @@ def export_package(
     precision: str = "fp32",
     source: dict | None = None,
     progress=None,
+    map_conf: float | None = None,
 ) -> dict:
-    """Export ``model`` as a package in ``out_dir``; returns the manifest."""
+    """Export ``model`` as a package in ``out_dir``; returns the manifest.
+    ``map_conf``: the confidence threshold this model's maps should keep
+    (measured by ``abot-edge heldout --recon-every``; ``run --conf`` defaults
+    to it)."""
     import onnx
     from abot_edge.package import sha256_file
 
     if precision not in PRECISIONS:
         raise ValueError(f"unknown {precision=}; one of {PRECISIONS}")
+    if map_conf is not None and not 0.0 <= map_conf < 1.0:
+        raise ValueError(f"{map_conf=} must be in [0, 1): a sigmoid confidence threshold")
     cfg: ModelConfig = model.cfg
     out = Path(out_dir)
     tmp = out.with_name(out.name + ".partial")
@@ -147,6 +153,8 @@ def export_package(
         "tolerance": TOLERANCE[precision],
         "exporter": {"torch": torch.__version__, "onnx": onnx.__version__, "export_seconds": timings},
     }
+    if map_conf is not None:
+        manifest["map_conf"] = float(map_conf)
     (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
     if out.exists():
         shutil.rmtree(out)

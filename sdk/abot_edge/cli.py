@@ -126,7 +126,9 @@ def run_stream(args) -> dict:
         )
         # the corrected trajectory is rewritten (atomically) after every optimisation
         lc.on_update = lambda lc_: lc_.write(out, with_map=False)
-    vmap = None if args.pose_only else VoxelMap(voxel_size=args.voxel, conf_threshold=args.conf)
+    conf = getattr(args, "conf", None)
+    conf = rec.package.map_conf if conf is None else conf  # the package's own threshold unless told
+    vmap = None if args.pose_only else VoxelMap(voxel_size=args.voxel, conf_threshold=conf)
     traj = TrajectoryWriter(out / "trajectory_tum.txt", out / "trajectory_kitti.txt")
     source = open_source(args.source)
     max_frames = getattr(args, "max_frames", None)
@@ -219,6 +221,7 @@ def run_stream(args) -> dict:
             "peak_rss_mb": _peak_rss_mb(),
             "map_points": len(vmap) if vmap is not None else 0,
             "map_confident_fraction": vmap.confident_fraction() if vmap is not None else None,
+            "map_conf": conf if vmap is not None else None,
             "serial": sink.stats if sink is not None else None,
             "outputs": sorted(p.name for p in out.iterdir()),
             "final_position": np.asarray(rec.chain.T_world_cur[:3, 3]).tolist(),
@@ -231,7 +234,7 @@ def run_stream(args) -> dict:
             # e.g. the simulator-trained default on real footage: an empty map says nothing by itself
             summary["warning"] = (
                 f"the map kept {100 * cf:.2f}% of the pixels: the model's confidence was below --conf "
-                f"{args.conf} almost everywhere (footage unlike what it was trained on?); its points are "
+                f"{conf} almost everywhere (footage unlike what it was trained on?); its points are "
                 "unreliable here; to map them anyway, lower --conf (e.g. --conf 0.01)"
             )
             print(f"abot-edge: warning: {summary['warning']}", file=sys.stderr)
@@ -348,7 +351,12 @@ def cmd_export(args) -> int:
         model = build_model(cfg, seed=args.seed, init="unit")
     t0 = time.perf_counter()
     manifest = export_package(
-        model, args.out, args.precision, source, progress=lambda g, s: print(f"  {g}: {s:.1f}s", file=sys.stderr)
+        model,
+        args.out,
+        args.precision,
+        source,
+        progress=lambda g, s: print(f"  {g}: {s:.1f}s", file=sys.stderr),
+        map_conf=args.map_conf,
     )
     sizes = {f: (Path(args.out) / f).stat().st_size for f in manifest["files"]}
     print(
@@ -436,7 +444,7 @@ def cmd_demo(args) -> int:
         fallback_cpu=False,
         threads=None,
         voxel=0.05,
-        conf=0.1,
+        conf=None,  # the package's map_conf
         max_frames=args.max_frames,
         stride=1,
         npz=False,
@@ -505,6 +513,7 @@ def cmd_train(args) -> int:
         cpu_bf16=args.cpu_bf16,
         weight_decay=args.weight_decay,
         w_pose=args.w_pose,
+        w_len=args.w_len,
         conf_tau=args.conf_tau,
         conf_align=args.conf_align,
         w_flow=args.w_flow,
@@ -818,7 +827,12 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--stride", type=int, default=1)
     r.add_argument("--threads", type=int, default=None)
     r.add_argument("--voxel", type=float, default=0.05, help="map voxel size (the package's units: metres when metric)")
-    r.add_argument("--conf", type=float, default=0.1, help="map confidence threshold (sigmoid)")
+    r.add_argument(
+        "--conf",
+        type=float,
+        default=None,
+        help="map confidence threshold (sigmoid; default: the package's map_conf, else 0.1)",
+    )
     r.add_argument("--npz", action="store_true", help="also write frames/NNNNNN.npz per frame")
     r.add_argument("--serial", default=None, help="stream poses out: PORT[:BAUD] (e.g. /dev/ttyUSB0:921600)")
     r.add_argument("--serial-format", default="abot", choices=["abot", "mavlink"])
@@ -846,6 +860,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--precision", default="fp32", choices=["fp32", "fp16"])
+    e.add_argument(
+        "--map-conf",
+        type=float,
+        default=None,
+        help="the map confidence threshold this model's `run` should default to (measure it: heldout --recon-every)",
+    )
     e.add_argument("--height", type=int, default=None)
     e.add_argument("--width", type=int, default=None)
     e.add_argument("--out", required=True)
@@ -911,6 +931,12 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--cpu-bf16", action="store_true")
     t.add_argument("--weight-decay", type=float, default=0.05, help="AdamW decoupled weight decay")
     t.add_argument("--w-pose", type=float, default=1.0, help="weight of the pose loss against points and normals")
+    t.add_argument(
+        "--w-len",
+        type=float,
+        default=0.0,
+        help="stages I-II: weight of a log step-length loss (each adjacent step's relative length error)",
+    )
     t.add_argument(
         "--conf-tau",
         type=float,

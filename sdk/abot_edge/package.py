@@ -38,6 +38,9 @@ def safe_member(root: Path, name: str) -> Path:
     return p
 
 
+DEFAULT_MAP_CONF = 0.1  # a package that does not say
+
+
 @dataclass(frozen=True)
 class GraphSpec:
     name: str
@@ -87,6 +90,13 @@ class ModelPackage:
     def tolerance(self) -> dict:
         return self.manifest.get("tolerance", {})
 
+    @property
+    def map_conf(self) -> float:
+        """The confidence a map point needs (``run --conf``'s default): the
+        package's own, measured for its confidence branch at export
+        (``export --map-conf``), else ``DEFAULT_MAP_CONF``."""
+        return float(self.manifest.get("map_conf", DEFAULT_MAP_CONF))
+
 
 def load_package(
     model_dir: str | Path, verify_checksums: bool = True, resolution: tuple[int, int] | None = None
@@ -131,6 +141,9 @@ def load_package(
             f"{str(root)!r}: package resolution is {res[0]}x{res[1]}, but {resolution[0]}x{resolution[1]} was "
             "requested; export a package at that resolution (`abot-edge export --height H --width W`)"
         )
+    mc = manifest.get("map_conf", DEFAULT_MAP_CONF)
+    if isinstance(mc, bool) or not isinstance(mc, (int, float)) or not 0.0 <= mc < 1.0:
+        raise PackageError(f"{str(mpath)!r}: map_conf={mc!r} must be a number in [0, 1) (a sigmoid threshold)")
     files = manifest["files"]
     if not isinstance(files, dict):
         raise PackageError(f"{str(mpath)!r}: 'files' must map file names to sha256")

@@ -15,9 +15,12 @@ def test_heldout_table_structure(tiny_package):
     rc = res["rows"][0]["recon"]
     assert 0 <= rc["f1"] <= 1 and rc["chamfer"] > 0
     cr = rc["conf_ranking"]
-    assert set(cr) == {"all", "top25", "oracle25", "top50", "oracle50"}
+    assert set(cr) == {"all", "all_good", "top25", "oracle25", "top50", "oracle50", "by_threshold"}
     assert 0 <= cr["oracle25"] <= cr["oracle50"] <= cr["all"] <= 1 and cr["oracle50"] <= cr["top50"]
     assert set(res["mean"]["model"]["conf_ranking"]) == set(cr)
+    kept = [cr["by_threshold"][t]["kept"] for t in ("0.05", "0.1", "0.2", "0.5")]
+    assert kept == sorted(kept, reverse=True) and 0 <= kept[-1] <= kept[0] <= 1
+    assert set(res["mean"]["model"]["conf_ranking"]["by_threshold"]) == set(cr["by_threshold"])
     assert res["units"] == "relative" and "ate_se3" not in res["rows"][0]["model"]
 
 
@@ -28,6 +31,11 @@ def test_conf_ranking_tells_a_knowing_confidence_from_noise():
     assert knows["top50"] == pytest.approx(knows["oracle50"]) and knows["top25"] < knows["top50"] < knows["all"]
     assert abs(noise["top50"] - noise["all"]) < 0.05 * noise["all"] < knows["all"] - knows["top50"]
     assert conf_ranking(err, err)["top50"] > noise["all"]  # a confidence that is backwards
+    # a map keeping conf >= c: a knowing confidence keeps better pixels the higher c is
+    conf = 1.0 / (1.0 + err / 0.1)
+    by = conf_ranking(err, conf)["by_threshold"]
+    assert by["0.05"]["kept"] > by["0.5"]["kept"] > 0 and by["0.5"]["error"] < by["0.05"]["error"]
+    assert by["0.5"]["good"] == 1.0 and by["0.5"]["kept"] == pytest.approx((err <= 0.1).mean(), abs=1e-3)
 
 
 def test_metric_package_is_also_scored_without_the_scale_fit(tiny_package, tmp_path):

@@ -54,6 +54,35 @@ def test_known_rotation_error_gives_known_geodesic():
     assert abs(res["pose_rot_deg"].item() - np.degrees(0.1)) < 1e-4
 
 
+def test_step_length_loss_is_the_log_ratio_of_adjacent_steps_and_ignores_direction():
+    g = torch.Generator().manual_seed(3)
+    rel = _rand_T(g, 5)[None]
+    world = [torch.eye(4, dtype=torch.float64)]
+    for k in range(5):
+        world.append(world[-1] @ rel[0, k])
+    T_world = torch.stack(world)[None]
+    assert L.step_length_loss(rel, T_world, eps=0.0).item() < 1e-9
+    # every step twice as long: |log 2| whatever the scene's scale
+    long = rel.clone()
+    long[..., :3, 3] *= 2.0
+    assert abs(L.step_length_loss(long, T_world, eps=0.0).item() - np.log(2.0)) < 1e-9
+    # the same lengths in another direction cost nothing (pose_loss scores direction)
+    turned = rel.clone()
+    turned[..., :3, 3] = -rel[..., :3, 3]
+    assert L.step_length_loss(turned, T_world, eps=0.0).item() < 1e-9
+    # a still frame: eps keeps the term finite
+    still = T_world.clone()
+    still[:, 2:] = T_world[:, 1:2]
+    assert np.isfinite(L.step_length_loss(rel, still).item())
+    # it pulls a short step longer: the gradient on each translation points against it
+    short = rel.clone()
+    short[..., :3, 3] *= 0.5
+    short.requires_grad_(True)
+    L.step_length_loss(short, T_world).backward()
+    along = (short.grad[0, :, :3, 3] * short.detach()[0, :, :3, 3]).sum(-1)
+    assert (along < 0).all(), along
+
+
 def test_gap_weights_mean_one_and_grow_with_gap():
     i, j = L.pair_index(20, 12)
     w = L.gap_weights(j - i, 0.5)
@@ -222,9 +251,11 @@ def test_training_checkpoint_exports_and_verifies(tmp_path, clips):
     tr.train_step([clips[0]])
     d = tr.save()
     pkg = tmp_path / "pkg"
-    assert main(["export", "--checkpoint", str(d / "ema.safetensors"), "--out", str(pkg)]) == 0
+    argv = ["export", "--checkpoint", str(d / "ema.safetensors"), "--out", str(pkg), "--map-conf", "0.25"]
+    assert main(argv) == 0
     m = json.loads((pkg / "manifest.json").read_text())
     assert m["source"]["kind"] == "checkpoint" and len(m["source"]["sha256"]) == 64
+    assert m["map_conf"] == 0.25  # run's --conf default for this package
     assert "refiner" in m["graphs"]  # stage II trained it
     assert main(["verify", str(pkg), "--frames", "10", "--checkpoint", str(d / "ema.safetensors")]) == 0
 

@@ -22,6 +22,30 @@ def video(tmp_path, frames):
     return path
 
 
+def test_run_maps_at_the_packages_own_threshold_unless_told(tiny_package, video, tmp_path):
+    import shutil
+
+    from abot_edge.errors import PackageError
+    from abot_edge.package import load_package
+
+    pkg = tmp_path / "pkg"
+    shutil.copytree(tiny_package, pkg)
+    man = json.loads((pkg / "manifest.json").read_text())
+    runs = {}
+    for name, mc, extra in (("low", 0.0, []), ("high", 0.9, []), ("told", 0.9, ["--conf", "0.0"])):
+        (pkg / "manifest.json").write_text(json.dumps({**man, "map_conf": mc}))
+        out = tmp_path / name
+        argv = ["run", str(video), "--model", str(pkg), "--out", str(out), "--max-frames", "4", "--track-refine", "off"]
+        assert main([*argv, *extra]) == 0
+        runs[name] = json.loads((out / "summary.json").read_text())
+    assert runs["low"]["map_conf"] == 0.0 and runs["high"]["map_conf"] == 0.9 and runs["told"]["map_conf"] == 0.0
+    assert runs["low"]["map_confident_fraction"] == 1.0 == runs["told"]["map_confident_fraction"]
+    assert runs["high"]["map_confident_fraction"] < runs["low"]["map_confident_fraction"]
+    (pkg / "manifest.json").write_text(json.dumps({**man, "map_conf": 1.5}))
+    with pytest.raises(PackageError, match="map_conf"):
+        load_package(pkg, verify_checksums=False)
+
+
 def test_run_on_video_writes_all_outputs(tiny_package, video, tmp_path, capsys):
     out = tmp_path / "run"
     rc = main(["run", str(video), "--model", str(tiny_package), "--out", str(out), "--max-frames", "20", "--npz"])
@@ -37,6 +61,7 @@ def test_run_on_video_writes_all_outputs(tiny_package, video, tmp_path, capsys):
     assert len(list((out / "frames").glob("*.npz"))) == 20
     assert (out / "map.ply").read_bytes().startswith(b"ply\n")
     assert 0 < s["map_confident_fraction"] <= 1 and "warning" not in s
+    assert s["map_conf"] == 0.1  # the tiny package says nothing: DEFAULT_MAP_CONF
     # a confidence below the threshold everywhere: an (almost) empty map, said plainly
     out2 = tmp_path / "strict"
     argv = ["run", str(video), "--model", str(tiny_package), "--out", str(out2), "--max-frames", "4", "--conf", "1.01"]

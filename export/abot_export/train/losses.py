@@ -92,6 +92,24 @@ def pose_loss(
     return {"pose": loss, "pose_trans": l_t.mean().detach(), "pose_rot_deg": torch.rad2deg(l_r).mean().detach()}
 
 
+def step_length_loss(T_rel_pred: torch.Tensor, T_world_gt: torch.Tensor, eps: float = 2e-3) -> torch.Tensor:
+    """L1 of the log step-length ratio of every adjacent pair,
+    ``|log((|t_pred| + eps) / (|t_gt| + eps))|``, averaged.
+
+    The translation term of ``pose_loss`` is an L1 in the clip's unit (its mean
+    depth): a 3x-short step on a deep street and a 30% error in a room weigh
+    about alike there. This term is the step's *relative* error, the quantity
+    Sim(3)-aligned RPE_t and a robot's odometry scale depend on; ``eps`` (in
+    the clip unit) keeps near-still frames from dominating.
+    """
+    S = T_rel_pred.shape[1] + 1
+    idx = torch.arange(S - 1, device=T_rel_pred.device)
+    T_gt = gt_pairs(T_world_gt.to(T_rel_pred.dtype), idx, idx + 1)
+    l_pred = T_rel_pred[..., :3, 3].norm(dim=-1)
+    l_gt = T_gt[..., :3, 3].norm(dim=-1)
+    return torch.log((l_pred + eps) / (l_gt + eps)).abs().mean()
+
+
 def smooth_loss(dw: torch.Tensor) -> torch.Tensor:
     """Magnitude plus temporal variation of the refiner residuals ``[B, S-1, 3]``."""
     mag = (dw**2).sum(-1).mean()

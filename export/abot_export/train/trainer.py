@@ -40,6 +40,7 @@ class TrainConfig:
     w_trans: float = 1.0
     w_rot: float = 1.0
     w_smooth: float = 0.1
+    w_len: float = 0.0  # > 0: add the log step-length ratio of adjacent pairs (losses.step_length_loss)
     w_pts: float = 0.5
     w_normal: float = 0.1
     w_conf: float = 1.0
@@ -102,11 +103,14 @@ def compute_losses(model: ABotRecon, batch: dict, tc: TrainConfig, probe=None) -
     res["pts"] = L.point_loss(pts, pts_gt, valid)
     res["normal"] = L.normal_loss(pts, pts_gt, valid)
     res["smooth"] = L.smooth_loss(out["dw"].float())
+    res["len"] = L.step_length_loss(T_rel, T_gt)
     # collapse detector: how much the per-frame pose descriptor moves within a
     # clip, relative to its size (a pose path that ignores the images reads ~0)
     z = out["z"].detach().float()
     res["z_rel_std"] = (z.std(dim=1).mean() / z.abs().mean().clamp_min(1e-12)).detach()
     total = tc.w_pose * res["pose"].float() + tc.w_pts * res["pts"] + tc.w_normal * res["normal"]
+    if tc.w_len > 0:
+        total = total + tc.w_len * res["len"].float()
     if probe is not None:  # frame 0 of a clip is fused with itself: no motion to read
         from .motion import probe_losses
 
