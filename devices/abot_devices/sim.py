@@ -308,15 +308,33 @@ def _walk(rng, n: int, fps: float, speed: float, scene_name: str, turn: float) -
     return pos, head
 
 
+def _speed_profile(rng, n: int, fps: float, v_max: float = 10.0, accel: float = 2.5) -> np.ndarray:
+    """A car's speed per frame (m/s): it drives to a drawn target speed at
+    most ``accel`` m/s^2 (a normal car's braking and pulling away), holds it
+    1-4 s, then draws the next (a quarter of them a stop). Starts anywhere in
+    ``[0, v_max]``, stopped included."""
+    v = float(rng.uniform(0.0, v_max)) if rng.random() < 0.8 else 0.0
+    out, target, left = np.zeros(n), v, 0
+    for i in range(n):
+        if left <= 0:
+            target = 0.0 if rng.random() < 0.25 else float(rng.uniform(1.0, v_max))
+            left = int((abs(target - v) / accel + rng.uniform(1.0, 4.0)) * fps)  # get there, then hold
+        v += float(np.clip(target - v, -accel / fps, accel / fps))
+        out[i], left = v, left - 1
+    return out
+
+
 def make_trajectory(kind: str, n: int, fps: float, seed: int, scene_name: str, shared: Path | None = None):
     """Camera-to-world poses ``[n, 4, 4]`` and timestamps (s)."""
     rng = np.random.default_rng(seed + 1000)
     t = np.arange(n) / fps
-    if kind == "drive":
+    if kind in ("drive", "drive-varied"):
         speed = rng.uniform(4.0, 8.0)
         heading = np.cumsum(_smooth_noise(rng, n, 0.01, int(fps)))
         if scene_name in ("street", "loop"):  # follow the street grid
             heading = np.zeros(n) + rng.choice([0, np.pi / 2, np.pi, -np.pi / 2])
+        if kind == "drive-varied":  # speeds that change: accelerating, braking, stopping
+            speed = _speed_profile(rng, n, fps)[:, None]
         step = np.stack([np.cos(heading), np.sin(heading), np.zeros(n)], 1) * speed / fps
         start = np.array([-1.0 + 20 * rng.integers(-2, 2), 20 * rng.integers(-2, 2) - 2.0, 1.6])
         pos = start + np.cumsum(step, 0)
@@ -327,7 +345,10 @@ def make_trajectory(kind: str, n: int, fps: float, seed: int, scene_name: str, s
             ax = int(abs(np.cos(heading[0])) < 0.5)  # 0: along x, 1: along y
             room = max(0.0, CITY_HALF - VIEW_AHEAD - 0.5 * np.ptp(pos[:, ax]))
             pos[:, ax] += float(np.clip(start[ax], -room, room)) - pos[:, ax].mean()
-        return _poses_from_path(pos, pitch=_smooth_noise(rng, n, 0.01, 5)), t
+        # a stopped car keeps its heading (the path's direction is undefined there);
+        # the constant-speed drives keep theirs from the path, bit for bit as before
+        head = heading if kind == "drive-varied" else None
+        return _poses_from_path(pos, pitch=_smooth_noise(rng, n, 0.01, 5), heading=head), t
     if kind == "handheld":
         pos, head = _walk(rng, n, fps, rng.uniform(0.5, 1.2), scene_name, 0.03)
         pos += [0, 0, 1.5]
@@ -377,7 +398,7 @@ def make_trajectory(kind: str, n: int, fps: float, seed: int, scene_name: str, s
             except ValueError:
                 raise ValueError(f"{kind=}: expected real:NAME, real:NAME@SECONDS or real:NAME@*") from None
         return real_trajectory(name, n, fps, shared, scene_name, start=start, start_fraction=at == "*"), t
-    raise ValueError(f"unknown trajectory {kind=}; one of drive, handheld, quadruped, orbit, real:NAME")
+    raise ValueError(f"unknown trajectory {kind=}; one of drive, drive-varied, handheld, quadruped, orbit, real:NAME")
 
 
 REAL = {

@@ -916,10 +916,11 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument(
         "--mix",
         default="synthetic",
-        choices=["synthetic", "with-real", "drives", "drive-heavy", "drive-paired"],
+        choices=["synthetic", "with-real", "drives", "drive-heavy", "drive-paired", "varied", "varied-heavy"],
         help="simulated trajectories: synthetic walks/drives/orbits, + recorded ones (TUM fr1/xyz, EuRoC V1_02), "
         "street drives only, synthetic with 3x the drives, or a street drive and a synthetic clip in turn "
-        "(with --batch 2: one of each in every step)",
+        "(with --batch 2: one of each in every step); varied / varied-heavy: synthetic / 3x drives, the drives "
+        "with speeds that change and stop",
     )
     t.add_argument(
         "--units",

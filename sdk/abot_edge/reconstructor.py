@@ -258,7 +258,14 @@ class StreamingReconstructor:
         if self._dense is not None:
             self._dense_out = {"points": self._points, "conf": self._conf}
         self.chain = PoseChain()
-        self.stats = {"frames": 0, "skipped": 0, "size_changes": 0, "dense_frames": 0, "track_fallbacks": 0}
+        self.stats = {
+            "frames": 0,
+            "skipped": 0,
+            "size_changes": 0,
+            "dense_frames": 0,
+            "track_fallbacks": 0,
+            "track_steps_shrunk": 0,
+        }
         self._track_prev: tuple[np.ndarray, np.ndarray, float] | None = None  # gray, depth, focal of frame n-1
         self._track_ms, self._track_calls = 0.0, 0
         self._last_ts: float | None = None
@@ -397,6 +404,7 @@ class StreamingReconstructor:
                 T_prev_cur, track_info = refine_step(g_prev, gray, z_prev, f_prev, T_model, self.track_cfg)
                 track_info.update(T_model=T_model, focal_px=f_prev)
                 self.stats["track_fallbacks"] += int(track_info["used"] == 0)
+                self.stats["track_steps_shrunk"] += int("length_scale" in track_info)
             lat["tracks"] = (time.perf_counter() - t0) * 1e3
             self._track_ms += lat["tracks"]
             self._track_calls += 1

@@ -56,7 +56,15 @@ class TrackConfig:
     ``prior_trans_rel`` x step length + ``prior_trans_m``, along it
     ``prior_length_rel`` x step length + ``prior_trans_m``. ``gate``: Huber
     threshold on the Mahalanobis residual; tracks beyond ``4 x gate`` at the
-    model pose are dropped as mistracks."""
+    model pose are dropped as mistracks.
+
+    The parallax check (modes ``rotation`` and ``direction``, which keep the
+    model's step length): the tracks' median parallax (their motion left
+    after the refined rotation) against the median the model's step would
+    make on its own depth. Where that step would move them at least
+    ``parallax_min_px`` but they moved less than ``parallax_ratio`` of it
+    (a stopped car that the model still sees driving), the step shrinks by
+    ``observed / (parallax_ratio x expected)``; 0 turns the check off."""
 
     mode: str = "direction"
     max_corners: int = 400
@@ -74,6 +82,8 @@ class TrackConfig:
     gate: float = 3.0
     iterations: int = 6
     min_tracks: int = 12
+    parallax_ratio: float = 0.3
+    parallax_min_px: float = 1.0
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -202,6 +212,19 @@ def refine_step(
     elif cfg.mode == "direction":
         n = np.linalg.norm(out[:3, 3])
         out[:3, 3] = out[:3, 3] / n * step if n > 1e-12 else T_prev_cur[:3, 3]
+    if cfg.mode != "full" and cfg.parallax_ratio > 0:
+        # parallax: the tracks' motion beyond the refined rotation (depth-free),
+        # observed and as the model's translation would make it on its depth
+        k = keep
+        uv_rot = cv2.projectPoints(X[k], x[:3], np.zeros(3), K, None)[0].reshape(-1, 2)
+        uv_step = cv2.projectPoints(X[k], x[:3], x_m[3:], K, None)[0].reshape(-1, 2)
+        p_obs = float(np.median(np.linalg.norm(b[k] - uv_rot, axis=1)))
+        p_exp = float(np.median(np.linalg.norm(uv_step - uv_rot, axis=1)))
+        info["parallax_px"] = [p_obs, p_exp]
+        if p_exp >= cfg.parallax_min_px and p_obs < cfg.parallax_ratio * p_exp:
+            f = p_obs / (cfg.parallax_ratio * p_exp)
+            out[:3, 3] *= f
+            info["length_scale"] = f
     dR = T_prev_cur[:3, :3].T @ out[:3, :3]
     info["used"] = int(keep.sum())
     info["rot_change_deg"] = float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1.0, 1.0))))

@@ -125,3 +125,31 @@ def test_a_drive_never_looks_past_the_edge_of_the_world(n, fps, seed):
     assert np.abs(p).max() + VIEW_AHEAD <= half + 1e-6
     for i in range(0, n, n // 10):
         assert (cam.frame_with_gt(i)["depth"] > 0).mean() > 0.6, i  # mostly structure, little sky
+
+
+def test_varied_drives_brake_stop_and_pull_away_within_a_cars_acceleration():
+    """``drive-varied``: the speed changes and stops (a constant-speed drive
+    lets a model learn a street's speed as a prior); never faster than a car
+    brakes or pulls away, and it stays on its street inside the city."""
+    from abot_devices.sim import VIEW_AHEAD
+    from abot_export.train.data import MIXES
+
+    stopped, spread = 0, []
+    for seed in range(6):
+        cam = SimCamera("street", "drive-varied", n_frames=150, fps=15, seed=seed, width=112, height=63)
+        p = cam.poses[:, :2, 3]
+        v = np.linalg.norm(np.diff(p, axis=0), axis=1) * 15  # m/s
+        assert np.abs(np.diff(v)).max() * 15 <= 2.5 + 1e-6 and v.max() <= 10.0 + 1e-6
+        stopped += int((v < 0.05).any())
+        R = cam.poses[:, :3, :3]
+        turn = np.degrees(np.arccos(np.clip((np.einsum("nij,nij->n", R[:-1], R[1:]) - 1) / 2, -1, 1)))
+        assert turn.max() < 1.0, turn.max()  # a stop is not a turn: the heading holds
+        spread.append(np.ptp(v))
+        lateral = p[:, int(np.ptp(p[:, 0]) > np.ptp(p[:, 1]))]
+        assert np.ptp(lateral) < 1e-6
+        half = max(abs(q.P0[:2]).max() for q in cam.scene.quads)
+        assert np.abs(p).max() + VIEW_AHEAD <= half + 1e-6
+    assert stopped >= 2 and np.median(spread) > 2.0  # stops, and speeds that change by metres per second
+    const = SimCamera("street", "drive", n_frames=150, fps=15, seed=0, width=112, height=63).poses[:, :2, 3]
+    assert np.ptp(np.linalg.norm(np.diff(const, axis=0), axis=1)) < 1e-9  # the held-out kind stays as it was
+    assert ("street", "drive-varied") in MIXES["varied"] and ("street", "drive") not in MIXES["varied-heavy"]

@@ -47,6 +47,27 @@ def test_rotation_is_recovered_whatever_the_depth_scale(scene, traj, seed):
     assert np.linalg.norm(T[:3, 3]) == pytest.approx(np.linalg.norm(bad[:3, 3]), rel=1e-9)
 
 
+@pytest.mark.parametrize("scene,traj,seed", [("street", "drive", 13), ("room", "handheld", 11)])
+def test_a_still_camera_that_the_model_sees_moving_is_stopped_by_the_parallax_check(scene, traj, seed):
+    """The same image twice (a stopped car) with the model's step as if it
+    drove on: the tracks do not move, so the step shrinks to ~0 in the modes
+    that keep the model's length; a real step the tracks confirm is left as
+    the model said; ``parallax_ratio=0`` turns the check off."""
+    (g0, g1), depth, f, true = _pair(scene, traj, seed)
+    driving = make_T(true[:3, :3], 3.0 * true[:3, 3])  # the default's 0.15 m/frame on a stopped car, say
+    for mode in ("direction", "rotation"):
+        T, info = refine_step(g0, g0, depth, f, driving, TrackConfig(mode=mode))
+        p_obs, p_exp = info["parallax_px"]
+        assert p_exp >= 1.0 and p_obs < 0.05 * p_exp, info["parallax_px"]
+        assert info["length_scale"] < 0.2 and np.linalg.norm(T[:3, 3]) < 0.2 * np.linalg.norm(driving[:3, 3])
+        T, info = refine_step(g0, g1, depth, f, true, TrackConfig(mode=mode))
+        assert "length_scale" not in info and info["parallax_px"][0] > 0.5 * info["parallax_px"][1]
+        assert np.linalg.norm(T[:3, 3]) == pytest.approx(np.linalg.norm(true[:3, 3]), rel=1e-9)
+        T, info = refine_step(g0, g0, depth, f, driving, TrackConfig(mode=mode, parallax_ratio=0.0))
+        assert "length_scale" not in info
+        assert np.linalg.norm(T[:3, 3]) == pytest.approx(np.linalg.norm(driving[:3, 3]), rel=1e-9)
+
+
 def test_no_texture_or_no_focal_returns_the_model_pose():
     flat = np.full((126, 224), 128, np.uint8)
     T0 = make_T(so3_exp(np.array([0.01, 0.0, 0.0])), np.array([0.0, 0.0, 0.1]))

@@ -115,11 +115,18 @@ TRAIN_MIX_REAL = TRAIN_MIX + (
 # synthetic mix with three times its drives (a third of the clips)
 TRAIN_MIX_DRIVES = (("street", "drive"),)
 TRAIN_MIX_DRIVE_HEAVY = TRAIN_MIX + 2 * TRAIN_MIX_DRIVES
+# the same with drives whose speed changes and stops (sim "drive-varied"):
+# the constant-speed drives let a model learn a street's speed as a prior
+# instead of measuring it (session 9)
+TRAIN_MIX_VARIED = tuple(("street", "drive-varied") if m == ("street", "drive") else m for m in TRAIN_MIX)
+TRAIN_MIX_VARIED_HEAVY = TRAIN_MIX_VARIED + 2 * (("street", "drive-varied"),)
 MIXES = {
     "synthetic": TRAIN_MIX,
     "with-real": TRAIN_MIX_REAL,
     "drives": TRAIN_MIX_DRIVES,
     "drive-heavy": TRAIN_MIX_DRIVE_HEAVY,
+    "varied": TRAIN_MIX_VARIED,
+    "varied-heavy": TRAIN_MIX_VARIED_HEAVY,
 }
 # mixes drawn as interleaved streams: with --batch 2, every step holds one
 # clip of each (a drive and a clip of the synthetic mix), so the gradient
