@@ -324,6 +324,9 @@ def _speed_profile(rng, n: int, fps: float, v_max: float = 10.0, accel: float = 
     return out
 
 
+TRAJECTORIES = ("drive", "drive-varied", "handheld", "quadruped", "orbit")  # + real:NAME (REAL)
+
+
 def make_trajectory(kind: str, n: int, fps: float, seed: int, scene_name: str, shared: Path | None = None):
     """Camera-to-world poses ``[n, 4, 4]`` and timestamps (s)."""
     rng = np.random.default_rng(seed + 1000)
@@ -398,7 +401,7 @@ def make_trajectory(kind: str, n: int, fps: float, seed: int, scene_name: str, s
             except ValueError:
                 raise ValueError(f"{kind=}: expected real:NAME, real:NAME@SECONDS or real:NAME@*") from None
         return real_trajectory(name, n, fps, shared, scene_name, start=start, start_fraction=at == "*"), t
-    raise ValueError(f"unknown trajectory {kind=}; one of drive, drive-varied, handheld, quadruped, orbit, real:NAME")
+    raise ValueError(f"unknown trajectory {kind=}; one of {', '.join(TRAJECTORIES)}, real:NAME")
 
 
 REAL = {

@@ -615,14 +615,14 @@ def _train_motion(args, out: Path, resume: bool, seed_base: int) -> int:
 
 
 def cmd_sim(args) -> int:
-    from abot_devices.sim import REAL, SCENES
+    from abot_devices.sim import REAL, SCENES, TRAJECTORIES
 
     if args.list:
         print(
             json.dumps(
                 {
                     "scenes": {k: {"default_trajectory": v[1], "revisits": k == "loop"} for k, v in SCENES.items()},
-                    "trajectories": ["drive", "handheld", "quadruped", "orbit", *[f"real:{r}" for r in REAL]],
+                    "trajectories": [*TRAJECTORIES, *[f"real:{r}" for r in REAL]],
                     "spec": "sim | sim:SCENE | sim:SCENE:TRAJECTORY (e.g. sim:room:real:fr2_desk)",
                 },
                 indent=2,
