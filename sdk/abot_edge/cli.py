@@ -213,6 +213,7 @@ def run_stream(args) -> dict:
             "pose_only": args.pose_only,
             "track_refine": rec.track_cfg.mode if rec.track_cfg is not None else None,
             "track_fallbacks": rec.stats["track_fallbacks"],
+            "track_steps_shrunk": rec.stats["track_steps_shrunk"],  # the parallax check: a still camera
             "frames": traj.n,  # written to the trajectory files (a frame interrupted mid-step is not)
             "skipped": rec.stats["skipped"],
             "source_stats": getattr(source, "stats", {}),

@@ -54,6 +54,7 @@ def test_run_on_video_writes_all_outputs(tiny_package, video, tmp_path, capsys):
     assert s["frames"] == 20 and s["status"] == "completed" and s["fps"] > 0
     assert set(s["latency_ms"]) == {"encoder", "decoder_step", "dense_head", "refiner", "tracks"}
     assert s["track_refine"] == "direction"  # run's default
+    assert 0 <= s["track_steps_shrunk"] <= s["frames"]  # counted (the check itself: tests/sdk/test_tracks.py)
     ts, T = read_tum(out / "trajectory_tum.txt")
     assert len(ts) == 20 and np.all(np.diff(ts) > 0)
     np.testing.assert_allclose(ts[1] - ts[0], 1 / 15, atol=1e-3)  # container timestamps
