@@ -281,17 +281,14 @@ def heldout_table(
     if all("recon" in r for r in rows):
         cr = [r["recon"]["conf_ranking"] for r in rows]
         mean["model"]["conf_ranking"] = {k: float(np.mean([c[k] for c in cr])) for k in cr[0] if k != "by_threshold"}
+
         # per threshold: the mean over sequences (error and good over those that kept any pixel)
+        def mean_of(t: str, k: str) -> float | None:
+            v = [c["by_threshold"][t][k] for c in cr if c["by_threshold"][t][k] is not None]
+            return float(np.mean(v)) if v else None
+
         mean["model"]["conf_ranking"]["by_threshold"] = {
-            t: {
-                k: (
-                    None
-                    if not (v := [c["by_threshold"][t][k] for c in cr if c["by_threshold"][t][k] is not None])
-                    else float(np.mean(v))
-                )
-                for k in ("kept", "error", "good")
-            }
-            for t in cr[0]["by_threshold"]
+            t: {k: mean_of(t, k) for k in ("kept", "error", "good")} for t in cr[0]["by_threshold"]
         }
     beats_cv = {k: mean["model"][k] < mean["constant_velocity"][k] for k in ("ate_rmse", "rpe_t", "rpe_r")}
     return {

@@ -79,12 +79,12 @@ def export_package(
     (measured by ``abot-edge heldout --recon-every``; ``run --conf`` defaults
     to it)."""
     import onnx
-    from abot_edge.package import sha256_file
+    from abot_edge.package import check_map_conf, sha256_file
 
     if precision not in PRECISIONS:
         raise ValueError(f"unknown {precision=}; one of {PRECISIONS}")
-    if map_conf is not None and not 0.0 <= map_conf < 1.0:
-        raise ValueError(f"{map_conf=} must be in [0, 1): a sigmoid confidence threshold")
+    if map_conf is not None:
+        map_conf = check_map_conf(map_conf)  # before minutes of export, not after
     cfg: ModelConfig = model.cfg
     out = Path(out_dir)
     tmp = out.with_name(out.name + ".partial")
@@ -154,7 +154,7 @@ def export_package(
         "exporter": {"torch": torch.__version__, "onnx": onnx.__version__, "export_seconds": timings},
     }
     if map_conf is not None:
-        manifest["map_conf"] = float(map_conf)
+        manifest["map_conf"] = map_conf
     (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
     if out.exists():
         shutil.rmtree(out)

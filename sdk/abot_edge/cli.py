@@ -126,8 +126,7 @@ def run_stream(args) -> dict:
         )
         # the corrected trajectory is rewritten (atomically) after every optimisation
         lc.on_update = lambda lc_: lc_.write(out, with_map=False)
-    conf = getattr(args, "conf", None)
-    conf = rec.package.map_conf if conf is None else conf  # the package's own threshold unless told
+    conf = rec.package.map_conf if args.conf is None else args.conf  # the package's own threshold unless told
     vmap = None if args.pose_only else VoxelMap(voxel_size=args.voxel, conf_threshold=conf)
     traj = TrajectoryWriter(out / "trajectory_tum.txt", out / "trajectory_kitti.txt")
     source = open_source(args.source)

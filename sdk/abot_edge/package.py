@@ -41,6 +41,14 @@ def safe_member(root: Path, name: str) -> Path:
 DEFAULT_MAP_CONF = 0.1  # a package that does not say
 
 
+def check_map_conf(value) -> float:
+    """A map threshold as a package may carry it (``map_conf``): a sigmoid
+    confidence in [0, 1). Raises ``ValueError`` otherwise."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value < 1.0:
+        raise ValueError(f"map_conf={value!r} must be a number in [0, 1) (a sigmoid confidence threshold)")
+    return float(value)
+
+
 @dataclass(frozen=True)
 class GraphSpec:
     name: str
@@ -141,9 +149,10 @@ def load_package(
             f"{str(root)!r}: package resolution is {res[0]}x{res[1]}, but {resolution[0]}x{resolution[1]} was "
             "requested; export a package at that resolution (`abot-edge export --height H --width W`)"
         )
-    mc = manifest.get("map_conf", DEFAULT_MAP_CONF)
-    if isinstance(mc, bool) or not isinstance(mc, (int, float)) or not 0.0 <= mc < 1.0:
-        raise PackageError(f"{str(mpath)!r}: map_conf={mc!r} must be a number in [0, 1) (a sigmoid threshold)")
+    try:
+        check_map_conf(manifest.get("map_conf", DEFAULT_MAP_CONF))
+    except ValueError as e:
+        raise PackageError(f"{str(mpath)!r}: {e}") from None
     files = manifest["files"]
     if not isinstance(files, dict):
         raise PackageError(f"{str(mpath)!r}: 'files' must map file names to sha256")

@@ -103,7 +103,8 @@ def compute_losses(model: ABotRecon, batch: dict, tc: TrainConfig, probe=None) -
     res["pts"] = L.point_loss(pts, pts_gt, valid)
     res["normal"] = L.normal_loss(pts, pts_gt, valid)
     res["smooth"] = L.smooth_loss(out["dw"].float())
-    res["len"] = L.step_length_loss(T_rel, T_gt)
+    # logged always; part of the graph only when it is part of the loss
+    res["len"] = L.step_length_loss(T_rel if tc.w_len > 0 else T_rel.detach(), T_gt)
     # collapse detector: how much the per-frame pose descriptor moves within a
     # clip, relative to its size (a pose path that ignores the images reads ~0)
     z = out["z"].detach().float()
