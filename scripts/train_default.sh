@@ -11,7 +11,9 @@
 #        stopped at 1050 of a 1500-step schedule and resumed to the end (the same as one run to 1500)
 #   IIM  stage II on IM's raw weights: fresh refiner, composition loss
 #   IIIM stage III on IIM's EMA: the confidence branch only (session 6)
-#   IIIa the same with the per-frame aligned confidence target (session 8: the shipped default)
+#   IIIa the same with the per-frame aligned confidence target (session 8's default)
+#   S10  IM, IIM and IIIa once more, the same commands on today's simulator (session 4's metric stages
+#        trained on drives that ran off the edge of the world; session 5 fixed that): the shipped default
 # THREADS (default 2) per run; the stop steps are those of the shipped model.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
@@ -48,3 +50,16 @@ train --stage III --steps 1200 --lr 3e-4 --warmup 30 --clip-len 10 --sim-fps 15 
   --mix with-real --conf-tau 0.1 --conf-align --data sim:880000 --init runs/edge_metric_II/final/ema.safetensors \
   --out runs/edge_metric_IIIa
 [ -d runs/edge_metric_IIIa/final ] || cp -r runs/edge_metric_IIIa/last runs/edge_metric_IIIa/final
+# session 10, the shipped default: IM / IIM / IIIa again with the same commands on
+# today's simulator (one thread each in session 10: THREADS=1). IM's raw weights are
+# also the ablation ladder's adjacent-only rung (runs/ladder_s10)
+train --stage I --steps 1500 --lr 1.5e-4 --warmup 50 --clip-len 10 --sim-fps 30 --interval 1,2 --w-flow 0.05 \
+  --adjacent-only --units metric --ema 0.999 --data sim:600000 --init runs/edge_p45_II/final/ema.safetensors \
+  --out runs/ladder_s10_adjacent
+train --stage II --steps 500 --lr 4e-5 --warmup 30 --clip-len 10 --sim-fps 30 --interval 1,2 --w-flow 0.05 \
+  --ema 0.99 --data sim:640000 --init runs/ladder_s10_adjacent/last/model.safetensors --reinit refiner --out runs/edge_s10_II
+[ -d runs/edge_s10_II/final ] || cp -r runs/edge_s10_II/last runs/edge_s10_II/final
+train --stage III --steps 1200 --lr 3e-4 --warmup 30 --clip-len 10 --sim-fps 15 --interval 1,2 --ema 0.99 \
+  --mix with-real --conf-tau 0.1 --conf-align --data sim:880000 --init runs/edge_s10_II/final/ema.safetensors \
+  --out runs/edge_s10_IIIa
+[ -d runs/edge_s10_IIIa/final ] || cp -r runs/edge_s10_IIIa/last runs/edge_s10_IIIa/final

@@ -576,7 +576,7 @@ def _train_model(args, resume: bool, init_pi3, reinit_groups):
 
 def _train_motion(args, out: Path, resume: bool, seed_base: int) -> int:
     """``train --stage P``: motion pretraining of the early-fusion encoder (see abot_export.train.motion)."""
-    from abot_export.train.data import SimClips
+    from abot_export.train.data import make_clips
     from abot_export.train.motion import MotionConfig, fit_motion
 
     if args.init_pi3 or args.reinit or args.adjacent_only:
@@ -594,7 +594,8 @@ def _train_motion(args, out: Path, resume: bool, seed_base: int) -> int:
     import torch
 
     torch.manual_seed(args.seed)
-    data = SimClips(
+    data = make_clips(
+        args.mix,
         model.cfg.img_w,
         model.cfg.img_h,
         mc.clip_len,
@@ -920,7 +921,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="simulated trajectories: synthetic walks/drives/orbits, + recorded ones (TUM fr1/xyz, EuRoC V1_02), "
         "street drives only, synthetic with 3x the drives, or a street drive and a synthetic clip in turn "
         "(with --batch 2: one of each in every step); varied / varied-heavy: synthetic / 3x drives, the drives "
-        "with speeds that change and stop",
+        "with speeds that change and stop (stage P draws its clips from the mix too)",
     )
     t.add_argument(
         "--units",

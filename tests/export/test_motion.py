@@ -177,3 +177,27 @@ def test_a_faster_simulated_camera_moves_less_per_frame():
             torch.linalg.norm(b["T_world_cam"][0, 1:, :3, 3] - b["T_world_cam"][0, :-1, :3, 3], dim=-1).mean()
         )
     assert 0.2 < steps[45.0] / steps[15.0] < 0.5, steps
+
+
+def test_stage_p_cli_draws_the_mix_it_is_given(tmp_path, monkeypatch):
+    """``train --stage P --mix M``: the motion pretraining's clips come from M
+    (session 10: varied-speed drives for the street flow), at the given rate
+    and strides."""
+    import abot_export.train.motion as motion
+    from abot_edge.cli import main
+    from abot_export.train.data import MIXES
+
+    seen = {}
+
+    def fake_fit(model, mc, data, out, stop_at=None, probe_init=None):
+        seen.update(data=data, mc=mc)
+        return 0
+
+    monkeypatch.setattr(motion, "fit_motion", fake_fit)
+    args = ["train", "--config", "edge", "--stage", "P", "--steps", "3", "--mix", "varied-heavy"]
+    args += ["--sim-fps", "30", "--interval", "1,4", "--data", "sim:7", "--out", str(tmp_path / "p")]
+    assert main(args) == 0
+    data = seen["data"]
+    assert data.mix == MIXES["varied-heavy"] and data.mix != MIXES["synthetic"]
+    assert data.interval == (1, 4) and data.fps == 30.0 and data.seed_base == 7
+    assert seen["mc"].steps == 3

@@ -142,12 +142,20 @@ def test_export_large_random_init(tmp_path):
 
 
 def test_shipped_default_model_verifies_against_its_checkpoint():
+    """The shipped package names its checkpoint by sha256 (manifest ``source``);
+    that checkpoint is committed under runs/*/final/, and the graphs match it."""
     from pathlib import Path
 
+    from abot_edge.package import sha256_file
+
     root = Path(__file__).resolve().parents[2]
-    pkg, ckpt = root / "models" / "default", root / "runs" / "edge_metric_IIIa" / "final" / "ema.safetensors"
+    pkg = root / "models" / "default"
     if not (pkg / "manifest.json").is_file():
         pytest.skip("no default model shipped")
+    want = json.loads((pkg / "manifest.json").read_text())["source"]["sha256"]
+    found = [p for p in sorted(root.glob("runs/*/final/ema.safetensors")) if sha256_file(p) == want]
+    assert found, f"the checkpoint of models/default (sha256 {want[:12]}...) is not committed under runs/*/final/"
+    ckpt = found[0]
     report = verify_package(pkg, frames=14, checkpoint=str(ckpt))
     assert report["ok"], report
     assert json.loads((pkg / "manifest.json").read_text())["config"]["name"] == "edge"
