@@ -62,11 +62,46 @@ def classical_vo(images: list[np.ndarray], K: np.ndarray) -> np.ndarray:
     return np.stack(T)
 
 
+STILL_M = 1e-3  # a true step below this (m/frame) is standing still
+
+
+def step_response(pred: np.ndarray, true: np.ndarray) -> dict:
+    """Does the step length follow the speed? ``pred``, ``true``: step lengths
+    per frame. Their correlation and the least-squares slope of predicted on
+    true in the estimate's own unit (divided by its mean ratio to the truth:
+    1 = follows the speed, 0 = a constant step, a learned speed prior); None
+    where the true speed does not change (a constant-speed drive: nothing to
+    follow). Also the median predicted step while the camera stands still and
+    while it moves (``scripts/diag/step_speed.py`` prints them)."""
+    pred, true = np.asarray(pred, np.float64), np.asarray(true, np.float64)
+    moving = true > STILL_M
+    varies = true.std() > 0.05 * max(float(true.mean()), 1e-12)
+    corr = slope = None
+    if varies:
+        corr = float(np.corrcoef(pred, true)[0, 1]) if pred.std() > 0 else 0.0
+        tc = true - true.mean()
+        ratio = float(pred[moving].sum() / max(true[moving].sum(), 1e-12))
+        slope = float((tc * (pred - pred.mean())).sum() / max((tc * tc).sum(), 1e-12)) / max(ratio, 1e-12)
+    return {
+        "step_corr": corr,
+        "step_slope": slope,
+        "pred_still_m": float(np.median(pred[~moving])) if (~moving).any() else None,
+        "pred_moving_m": float(np.median(pred[moving])) if moving.any() else None,
+        "true_moving_m": float(np.median(true[moving])) if moving.any() else None,
+        "still_frames": int((~moving).sum()),
+    }
+
+
+RESPONSE_KEYS = ("rot_std_ratio", "rot_corr", "trans_dir_cos", "step_corr", "step_slope")
+
+
 def pose_response(T_est: np.ndarray, T_gt: np.ndarray) -> dict:
     """Does the model respond to the images? Per-frame relative rotations
     (rotation vectors, deg) of the estimate against the truth: their spread
     ratio (0 = a constant output, 1 = as lively as the truth) and correlation;
-    the mean cosine between estimated and true translation directions."""
+    the mean cosine between estimated and true translation directions; the
+    step length against the speed (``step_response``'s correlation and slope,
+    None where the speed is constant)."""
 
     def rel(T):
         S = relative_steps(T)
@@ -79,7 +114,14 @@ def pose_response(T_est: np.ndarray, T_gt: np.ndarray) -> dict:
     lively = b.std() > 1e-12 and a.std() > 1e-6 * b.std()  # rounding noise is no response
     corr = float(np.corrcoef(a, b)[0, 1]) if lively else 0.0
     cos = np.sum(te * tg, 1) / np.maximum(np.linalg.norm(te, axis=1) * np.linalg.norm(tg, axis=1), 1e-12)
-    return {"rot_std_ratio": float(a.std() / max(b.std(), 1e-12)), "rot_corr": corr, "trans_dir_cos": float(cos.mean())}
+    steps = step_response(np.linalg.norm(te, axis=1), np.linalg.norm(tg, axis=1))
+    return {
+        "rot_std_ratio": float(a.std() / max(b.std(), 1e-12)),
+        "rot_corr": corr,
+        "trans_dir_cos": float(cos.mean()),
+        "step_corr": steps["step_corr"],
+        "step_slope": steps["step_slope"],
+    }
 
 
 def rpe_t_parts(T_est: np.ndarray, T_gt: np.ndarray, t: np.ndarray) -> dict:
@@ -271,10 +313,9 @@ def heldout_table(
     methods = [m for m in ("model", "constant_velocity", "classical_vo") if m in rows[0]]
     mean = {m: {k: float(np.mean([r[m][k] for r in rows])) for k in ("ate_rmse", "rpe_t", "rpe_r")} for m in methods}
     for m in methods:
-        mean[m]["response"] = {
-            k: float(np.mean([r[m]["response"][k] for r in rows]))
-            for k in ("rot_std_ratio", "rot_corr", "trans_dir_cos")
-        }
+        # the step keys: over the sequences whose speed changes (None if none does)
+        vals = {k: [r[m]["response"][k] for r in rows if r[m]["response"][k] is not None] for k in RESPONSE_KEYS}
+        mean[m]["response"] = {k: float(np.mean(v)) if v else None for k, v in vals.items()}
     mean["model"]["rpe_t_parts"] = {
         k: float(np.mean([r["model"]["rpe_t_parts"][k] for r in rows])) for k in ("true_length", "true_direction")
     }

@@ -16,29 +16,15 @@ import argparse
 import json
 
 import numpy as np
+from abot_devices.heldout import step_response
 from abot_devices.sim import SimCamera
 from abot_edge import StreamingReconstructor
 from abot_edge.metrics import evaluate
 from abot_edge.se3 import relative_steps
 
-STILL_M = 1e-3  # a true step below this (m/frame) is standing still
 
-
-def step_stats(pred: np.ndarray, true: np.ndarray) -> dict:
-    """``pred``, ``true``: step lengths per frame (m)."""
-    moving = true > STILL_M
-    c = float(np.corrcoef(pred, true)[0, 1]) if pred.std() > 0 and true.std() > 0 else float("nan")
-    tc = true - true.mean()
-    slope = float((tc * (pred - pred.mean())).sum() / max((tc * tc).sum(), 1e-12))
-    return {
-        "corr": c,
-        # the slope in the model's own unit: divided by its mean ratio to the truth (scale-free)
-        "slope": slope / max(float(pred[moving].sum() / max(true[moving].sum(), 1e-12)), 1e-12),
-        "pred_still_m": float(np.median(pred[~moving])) if (~moving).any() else None,
-        "pred_moving_m": float(np.median(pred[moving])) if moving.any() else None,
-        "true_moving_m": float(np.median(true[moving])) if moving.any() else None,
-        "still_frames": int((~moving).sum()),
-    }
+def _f(v, fmt: str) -> str:
+    return "n/a" if v is None else format(v, fmt)
 
 
 def main() -> None:
@@ -59,17 +45,22 @@ def main() -> None:
             pred = np.linalg.norm(relative_steps(T)[:, :3, 3], axis=1)
             true = np.linalg.norm(relative_steps(cam.poses)[:, :3, 3], axis=1)
             r = evaluate(cam.times, cam.poses, cam.times, T, "sim3", deltas=(1,), max_diff=1e-6)
-            row = {"scene": scene, "trajectory": traj, "seed": seed, **step_stats(pred, true)}
+            row = {"scene": scene, "trajectory": traj, "seed": seed, **step_response(pred, true)}
             row.update(ate=r["ate_rmse"], rpe_t=r["rpe_t"], scale=r["scale"])
             rows.append(row)
             print(
-                f"{scene}:{traj} {seed}: corr {row['corr']:+.2f} slope {row['slope']:.2f} | step still "
+                f"{scene}:{traj} {seed}: corr {_f(row['step_corr'], '+.2f')} "
+                f"slope {_f(row['step_slope'], '.2f')} | step still "
                 f"{row['pred_still_m'] if row['pred_still_m'] is None else round(row['pred_still_m'], 3)} "
                 f"moving {row['pred_moving_m']:.3f} (true {row['true_moving_m']:.3f}) | "
                 f"ATE {row['ate']:.3f} RPE_t {row['rpe_t']:.4f} scale {row['scale']:.2f}",
                 flush=True,
             )
-    mean = {k: float(np.nanmean([r[k] for r in rows])) for k in ("corr", "slope", "ate", "rpe_t")}
+    mean = {
+        k: float(np.mean([r[k] for r in rows if r[k] is not None]))
+        for k in ("step_corr", "step_slope", "ate", "rpe_t")
+        if any(r[k] is not None for r in rows)
+    }
     print("mean " + " ".join(f"{k} {v:.4f}" for k, v in mean.items()))
     if a.json:
         with open(a.json, "w") as f:

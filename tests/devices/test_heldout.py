@@ -76,6 +76,25 @@ def test_pose_response_tells_a_constant_output_from_a_live_one():
     assert const["rot_std_ratio"] < 1e-6 and const["rot_corr"] == 0.0
 
 
+def test_step_response_tells_a_measured_step_from_a_speed_prior():
+    from abot_devices.heldout import pose_response, step_response
+
+    true = np.concatenate([np.linspace(0.5, 0.0, 20), np.zeros(5), np.linspace(0.0, 0.8, 25)])
+    rng = np.random.default_rng(1)
+    measured = step_response(0.2 * true * rng.uniform(0.95, 1.05, true.size), true)  # a sixth of the unit, noisy
+    assert measured["step_corr"] > 0.98 and measured["step_slope"] == pytest.approx(1.0, abs=0.08)
+    assert measured["still_frames"] == 7 and measured["pred_still_m"] == 0.0
+    prior = step_response(np.full_like(true, 0.09) + rng.normal(0, 1e-3, true.size), true)  # a street prior
+    assert abs(prior["step_corr"]) < 0.5 and abs(prior["step_slope"]) < 0.05
+    assert prior["pred_still_m"] == pytest.approx(0.09, abs=0.01)
+    const = step_response(true[:10] * 0 + 0.3, np.full(10, 0.3))  # constant speed: nothing to follow
+    assert const["step_corr"] is None and const["step_slope"] is None
+    cam = SimCamera("street", "drive-varied", n_frames=40, seed=HELDOUT_SEED_BASE + 7)
+    r = pose_response(cam.poses, cam.poses)
+    assert r["step_corr"] == pytest.approx(1.0) and r["step_slope"] == pytest.approx(1.0)
+    assert pose_response(constant_velocity(cam.poses), cam.poses)["step_slope"] == pytest.approx(0.0, abs=1e-9)
+
+
 def test_rpe_t_parts_split_direction_from_length_error():
     from abot_devices.heldout import rpe_t_parts
     from abot_edge.se3 import relative_steps
