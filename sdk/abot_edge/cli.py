@@ -514,6 +514,7 @@ def cmd_train(args) -> int:
         weight_decay=args.weight_decay,
         w_pose=args.w_pose,
         w_len=args.w_len,
+        w_len_rel=args.w_len_rel,
         conf_tau=args.conf_tau,
         conf_align=args.conf_align,
         w_flow=args.w_flow,
@@ -938,6 +939,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=0.0,
         help="stages I-II: weight of a log step-length loss (each adjacent step's relative length error)",
+    )
+    t.add_argument(
+        "--w-len-rel",
+        type=float,
+        default=0.0,
+        help="stages I-II: weight of the step-length ratio's wander inside a clip (its log less the clip's mean: "
+        "the scale drift Sim(3)-aligned RPE_t sees, not the clip's own scale)",
     )
     t.add_argument(
         "--conf-tau",

@@ -83,6 +83,23 @@ def test_step_length_loss_is_the_log_ratio_of_adjacent_steps_and_ignores_directi
     assert (along < 0).all(), along
 
 
+def test_step_consistency_loss_forgives_one_scale_per_clip_not_a_wandering_one():
+    g = torch.Generator().manual_seed(4)
+    rel = _rand_T(g, 6)[None]
+    world = [torch.eye(4, dtype=torch.float64)]
+    for k in range(6):
+        world.append(world[-1] @ rel[0, k])
+    T_world = torch.stack(world)[None]
+    long = rel.clone()
+    long[..., :3, 3] *= 3.0  # the whole clip 3x: Sim(3) forgives it
+    assert L.step_consistency_loss(long, T_world, eps=0.0).item() < 1e-9
+    assert L.step_length_loss(long, T_world, eps=0.0).item() > 1.0
+    wander = rel.clone()
+    f = torch.tensor([1.0, 2.0, 1.0, 2.0, 1.0, 2.0], dtype=torch.float64)
+    wander[0, :, :3, 3] *= f[:, None]  # alternating 1x / 2x: half a log 2 off the mean each step
+    assert abs(L.step_consistency_loss(wander, T_world, eps=0.0).item() - 0.5 * np.log(2.0)) < 1e-9
+
+
 def test_gap_weights_mean_one_and_grow_with_gap():
     i, j = L.pair_index(20, 12)
     w = L.gap_weights(j - i, 0.5)

@@ -92,6 +92,16 @@ def pose_loss(
     return {"pose": loss, "pose_trans": l_t.mean().detach(), "pose_rot_deg": torch.rad2deg(l_r).mean().detach()}
 
 
+def log_step_ratio(T_rel_pred: torch.Tensor, T_world_gt: torch.Tensor, eps: float = 2e-3) -> torch.Tensor:
+    """``log((|t_pred| + eps) / (|t_gt| + eps))`` of every adjacent pair ``[B, S-1]``."""
+    S = T_rel_pred.shape[1] + 1
+    idx = torch.arange(S - 1, device=T_rel_pred.device)
+    T_gt = gt_pairs(T_world_gt.to(T_rel_pred.dtype), idx, idx + 1)
+    l_pred = T_rel_pred[..., :3, 3].norm(dim=-1)
+    l_gt = T_gt[..., :3, 3].norm(dim=-1)
+    return torch.log((l_pred + eps) / (l_gt + eps))
+
+
 def step_length_loss(T_rel_pred: torch.Tensor, T_world_gt: torch.Tensor, eps: float = 2e-3) -> torch.Tensor:
     """L1 of the log step-length ratio of every adjacent pair,
     ``|log((|t_pred| + eps) / (|t_gt| + eps))|``, averaged.
@@ -102,12 +112,21 @@ def step_length_loss(T_rel_pred: torch.Tensor, T_world_gt: torch.Tensor, eps: fl
     Sim(3)-aligned RPE_t and a robot's odometry scale depend on; ``eps`` (in
     the clip unit) keeps near-still frames from dominating.
     """
-    S = T_rel_pred.shape[1] + 1
-    idx = torch.arange(S - 1, device=T_rel_pred.device)
-    T_gt = gt_pairs(T_world_gt.to(T_rel_pred.dtype), idx, idx + 1)
-    l_pred = T_rel_pred[..., :3, 3].norm(dim=-1)
-    l_gt = T_gt[..., :3, 3].norm(dim=-1)
-    return torch.log((l_pred + eps) / (l_gt + eps)).abs().mean()
+    return log_step_ratio(T_rel_pred, T_world_gt, eps).abs().mean()
+
+
+def step_consistency_loss(T_rel_pred: torch.Tensor, T_world_gt: torch.Tensor, eps: float = 2e-3) -> torch.Tensor:
+    """L1 of the log step-length ratio *less its clip mean*: how much the
+    scale of the steps wanders inside a clip, whatever the clip's own scale.
+
+    A Sim(3)-aligned trajectory forgives one scale for the whole stream, not
+    a scale that changes from frame to frame; on streets the metric step's
+    error is mostly such a wander (log error std 0.35-0.6 per frame with a
+    lag-1 autocorrelation of 0.6-0.7, session 11), which ``step_length_loss``
+    only sees mixed with the absolute scale the clip's appearance gives.
+    """
+    r = log_step_ratio(T_rel_pred, T_world_gt, eps)
+    return (r - r.mean(dim=1, keepdim=True)).abs().mean()
 
 
 def smooth_loss(dw: torch.Tensor) -> torch.Tensor:

@@ -41,6 +41,7 @@ class TrainConfig:
     w_rot: float = 1.0
     w_smooth: float = 0.1
     w_len: float = 0.0  # > 0: add the log step-length ratio of adjacent pairs (losses.step_length_loss)
+    w_len_rel: float = 0.0  # > 0: add its wander inside the clip (losses.step_consistency_loss)
     w_pts: float = 0.5
     w_normal: float = 0.1
     w_conf: float = 1.0
@@ -110,8 +111,11 @@ def compute_losses(model: ABotRecon, batch: dict, tc: TrainConfig, probe=None) -
     z = out["z"].detach().float()
     res["z_rel_std"] = (z.std(dim=1).mean() / z.abs().mean().clamp_min(1e-12)).detach()
     total = tc.w_pose * res["pose"].float() + tc.w_pts * res["pts"] + tc.w_normal * res["normal"]
+    res["len_rel"] = L.step_consistency_loss(T_rel if tc.w_len_rel > 0 else T_rel.detach(), T_gt)
     if tc.w_len > 0:
         total = total + tc.w_len * res["len"].float()
+    if tc.w_len_rel > 0:
+        total = total + tc.w_len_rel * res["len_rel"].float()
     if probe is not None:  # frame 0 of a clip is fused with itself: no motion to read
         from .motion import probe_losses
 
