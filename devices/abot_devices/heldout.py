@@ -200,11 +200,13 @@ def evaluate_sequence(
     refiner: bool = True,
     fps: float = 15.0,
     track_refine: str | None = None,
+    step_smooth_s: float | None = None,
 ) -> dict:
     """One held-out sequence (``fps``: the camera's rate; the published
     table is at 15). ``recon_every=n`` also scores the dense points of every
     n-th frame (rendered at the package resolution so pixels correspond).
-    ``track_refine``: the SDK's track refinement mode (None: off)."""
+    ``track_refine``: the SDK's track refinement mode (None: off);
+    ``step_smooth_s``: the SDK's step-length filter (None: off)."""
     if recon_every:
         pkg = load_package(model_dir)
         width, height = pkg.width, pkg.height
@@ -219,6 +221,7 @@ def evaluate_sequence(
         dense_every=max(1, recon_every),
         refiner=refiner,
         track_refine=track_refine,
+        step_smooth_s=step_smooth_s,
     ) as rec:
         T_est = []
         for i, (img, ti) in enumerate(zip(images, t, strict=True)):
@@ -287,6 +290,7 @@ def heldout_table(
     fps: float = 15.0,
     track_refine: str | None = None,
     seed_base: int = HELDOUT_SEED_BASE,
+    step_smooth_s: float | None = None,
 ) -> dict:
     """Sequence ``k``'s seed ``s`` is ``seed_base + 100 k + s``; the published
     table is the default ``sequences`` from ``HELDOUT_SEED_BASE``. A lower
@@ -308,6 +312,7 @@ def heldout_table(
                     refiner=refiner,
                     fps=fps,
                     track_refine=track_refine,
+                    step_smooth_s=step_smooth_s,
                 )
             )
     methods = [m for m in ("model", "constant_velocity", "classical_vo") if m in rows[0]]
@@ -337,6 +342,7 @@ def heldout_table(
         "units": load_package(model_dir, verify_checksums=False).units,
         "refiner": refiner,
         "track_refine": track_refine,
+        "step_smooth_s": step_smooth_s,
         "seed_base": seed_base,
         "sequences": [f"{sc}:{tr}" for sc, tr in sequences],
         "rows": rows,

@@ -6,6 +6,7 @@ import argparse
 import contextlib
 import json
 import logging
+import math
 import os
 import signal
 import sys
@@ -13,6 +14,7 @@ import time
 from pathlib import Path
 
 from .errors import AbotEdgeError, InputError
+from .stepfilter import DEFAULT_TAU_S as DEFAULT_STEP_SMOOTH_S
 from .tracks import MODES as TRACK_MODES
 
 log = logging.getLogger("abot_edge")
@@ -90,6 +92,13 @@ def _track_mode(args) -> str | None:
     return None if mode in (None, "off") else mode
 
 
+def _step_smooth(args) -> float | None:
+    v = getattr(args, "step_smooth", None)
+    if v is not None and not (v >= 0 and math.isfinite(v)):
+        raise InputError(f"--step-smooth {v}: a time constant in seconds, >= 0 (0: off)")
+    return v or None
+
+
 def run_stream(args) -> dict:
     """The body of ``abot-edge run``; every completed frame is on disk even
     when the run is interrupted (Ctrl-C, SIGTERM, a source that dies)."""
@@ -113,6 +122,7 @@ def run_stream(args) -> dict:
         keep_image=loop or not args.pose_only,
         descriptors=loop,
         track_refine=_track_mode(args),
+        step_smooth_s=_step_smooth(args),
     )
     lc = None
     if loop:
@@ -213,6 +223,7 @@ def run_stream(args) -> dict:
             "track_refine": rec.track_cfg.mode if rec.track_cfg is not None else None,
             "track_fallbacks": rec.stats["track_fallbacks"],
             "track_steps_shrunk": rec.stats["track_steps_shrunk"],  # the parallax check: a still camera
+            "step_smooth_s": rec.step_filter.tau_s if rec.step_filter is not None else None,
             "frames": traj.n,  # written to the trajectory files (a frame interrupted mid-step is not)
             "skipped": rec.stats["skipped"],
             "source_stats": getattr(source, "stats", {}),
@@ -449,6 +460,7 @@ def cmd_demo(args) -> int:
         stride=1,
         npz=False,
         track_refine=args.track_refine,
+        step_smooth=args.step_smooth,
     )
     summary = run_stream(ns)
     print(json.dumps(summary, indent=2))
@@ -687,6 +699,7 @@ def cmd_heldout(args) -> int:
         refiner=not args.no_refiner,
         fps=args.fps,
         track_refine=_track_mode(args),
+        step_smooth_s=_step_smooth(args),
         **({"seed_base": args.seed_base} if args.seed_base is not None else {}),
         **({"sequences": _sequences(args.sequences)} if args.sequences else {}),
     )
@@ -805,6 +818,12 @@ def _is_kitti(path) -> bool:
     return not str(path).endswith(".csv") and len(_rows(Path(path))[0]) == 12
 
 
+STEP_SMOOTH_HELP = (
+    "time constant (s) of the step-length filter: each step keeps its direction, its length follows the "
+    "filtered speed (abot_edge.stepfilter; 0: off; see models/MODEL_CARD.md)"
+)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="abot-edge", description="Streaming ABot-Recon on onnxruntime")
     p.add_argument("-v", "--verbose", action="store_true")
@@ -825,6 +844,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="correct each pose with KLT tracks on the model's depth (default direction; off: the model's poses as "
         "they are; see models/MODEL_CARD.md)",
     )
+    r.add_argument("--step-smooth", type=float, default=DEFAULT_STEP_SMOOTH_S, help=STEP_SMOOTH_HELP)
     r.add_argument("--max-frames", type=int, default=None)
     r.add_argument("--stride", type=int, default=1)
     r.add_argument("--threads", type=int, default=None)
@@ -1005,6 +1025,7 @@ def build_parser() -> argparse.ArgumentParser:
     ho.add_argument(
         "--track-refine", default=None, choices=(*TRACK_MODES, "off"), help="the SDK's KLT track refinement"
     )
+    ho.add_argument("--step-smooth", type=float, default=None, help=STEP_SMOOTH_HELP + " (default off)")
     ho.add_argument(
         "--sequences",
         default=None,
@@ -1059,6 +1080,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--source", default="sim:room", help="sim[:SCENE[:TRAJ]], a video or a folder")
     d.add_argument("--max-frames", type=int, default=150)
     d.add_argument("--track-refine", default="direction", choices=(*TRACK_MODES, "off"), help="as in run")
+    d.add_argument("--step-smooth", type=float, default=DEFAULT_STEP_SMOOTH_S, help="as in run")
     d.set_defaults(fn=cmd_demo)
     return p
 

@@ -21,6 +21,7 @@ from .pinhole import focal_from_points
 from .preprocess import fit_to, to_rgb_float
 from .runtime import RuntimeConfig, make_session
 from .se3 import PoseChain, make_T, so3_exp, svd_orthogonalize, transform_points
+from .stepfilter import StepLengthFilter
 from .tracks import TrackConfig, refine_step, to_gray_u8
 
 log = logging.getLogger(__name__)
@@ -39,7 +40,9 @@ class FrameResult:
     recognition, when asked for); ``tracks`` the track refinement's
     ``{tracks, used, rot_change_deg, T_model, focal_px}`` (when it ran:
     ``T_model`` the model's own ``T_prev_cur`` before it, ``focal_px`` the
-    focal fitted to the previous frame's points that it used).
+    focal fitted to the previous frame's points that it used);
+    ``step_length_raw`` the step's length before the step-length filter
+    (when it ran; ``T_prev_cur`` carries the filtered one).
     """
 
     index: int
@@ -53,6 +56,7 @@ class FrameResult:
     image: np.ndarray | None = None
     descriptor: np.ndarray | None = None
     tracks: dict | None = None
+    step_length_raw: float | None = None
     latency_ms: dict = field(default_factory=dict)
 
 
@@ -175,7 +179,9 @@ class StreamingReconstructor:
     ``TrackConfig`` corrects each relative pose with KLT tracks lifted by the previous
     frame's depth (``abot_edge.tracks``); it runs the dense head on every
     frame (its outputs still follow ``pose_only`` / ``dense_every``).
-    Memory is fixed at construction: nothing grows with the length of the
+    ``step_smooth_s``: the step-length filter's time constant in seconds
+    (``abot_edge.stepfilter``; None: each step keeps the length it came
+    with). Memory is fixed at construction: nothing grows with the length of the
     stream.
     """
 
@@ -195,12 +201,14 @@ class StreamingReconstructor:
         descriptors: bool = False,
         refiner: bool = True,
         track_refine: str | TrackConfig | None = None,
+        step_smooth_s: float | None = None,
     ):
         if dense_every < 1:
             raise ValueError(f"{dense_every=} must be >= 1")
         if isinstance(track_refine, str):
             track_refine = TrackConfig(mode=track_refine)
         self.track_cfg: TrackConfig | None = track_refine
+        self.step_filter = StepLengthFilter(step_smooth_s) if step_smooth_s else None
         self.package: ModelPackage = load_package(model_dir, verify_checksums=verify_checksums)
         self.rc = RuntimeConfig(provider=provider, threads=threads, fallback_to_cpu=fallback_to_cpu)
         self.pose_only = pose_only
@@ -282,6 +290,8 @@ class StreamingReconstructor:
             self._f_hist.fill(0)
             self._f_valid.fill(0)
         self.chain.reset()
+        if self.step_filter is not None:
+            self.step_filter.reset()
         self._track_prev = None
         self._last_ts = None
         self._last_size = None
@@ -408,6 +418,9 @@ class StreamingReconstructor:
             lat["tracks"] = (time.perf_counter() - t0) * 1e3
             self._track_ms += lat["tracks"]
             self._track_calls += 1
+        step_raw = None
+        if self.step_filter is not None and T_prev_cur is not None:
+            T_prev_cur, step_raw = self._filter_step(T_prev_cur, track_info, timestamp)
         T_world_cam = self.chain.T_world_cur.copy() if T_prev_cur is None else self.chain.push(T_prev_cur)
 
         res = FrameResult(
@@ -417,6 +430,7 @@ class StreamingReconstructor:
             T_prev_cur=T_prev_cur,
             dw=dw,
             tracks=track_info,
+            step_length_raw=step_raw,
             latency_ms=lat,
         )
         if self.descriptors:
@@ -442,3 +456,16 @@ class StreamingReconstructor:
         self.index += 1
         self.stats["frames"] += 1
         return res
+
+    def _filter_step(self, T: np.ndarray, track_info: dict | None, timestamp: float | None) -> tuple[np.ndarray, float]:
+        """The step-length filter on this frame's step: it sees the length
+        before the parallax check's factor (a stop is the check's to show)
+        and the interval from the timestamps; the direction stays."""
+        length = float(np.linalg.norm(T[:3, 3]))
+        shrink = float(track_info.get("length_scale", 1.0)) if track_info else 1.0
+        dt = timestamp - self._last_ts if timestamp is not None and self._last_ts is not None else None
+        smooth = self.step_filter.update(length / shrink, dt)
+        if length > 0:
+            T = T.copy()
+            T[:3, 3] *= smooth * shrink / length
+        return T, length
