@@ -33,7 +33,7 @@ import math
 
 import numpy as np
 
-DEFAULT_TAU_S: float | None = None  # run's default (None: off); chosen on validation sequences
+DEFAULT_TAU_S: float | None = 1.0  # run's default (s): models/MODEL_CARD.md, "Session 11"
 MIN_LEN = 1e-6  # a step shorter than this counts as this (log of zero)
 
 
