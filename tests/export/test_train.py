@@ -54,13 +54,17 @@ def test_known_rotation_error_gives_known_geodesic():
     assert abs(res["pose_rot_deg"].item() - np.degrees(0.1)) < 1e-4
 
 
-def test_step_length_loss_is_the_log_ratio_of_adjacent_steps_and_ignores_direction():
-    g = torch.Generator().manual_seed(3)
-    rel = _rand_T(g, 5)[None]
+def _rel_and_world(seed: int, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``n`` random relative steps ``[1, n, 4, 4]`` and the camera-to-world poses they chain into ``[1, n+1, 4, 4]``."""
+    rel = _rand_T(torch.Generator().manual_seed(seed), n)[None]
     world = [torch.eye(4, dtype=torch.float64)]
-    for k in range(5):
+    for k in range(n):
         world.append(world[-1] @ rel[0, k])
-    T_world = torch.stack(world)[None]
+    return rel, torch.stack(world)[None]
+
+
+def test_step_length_loss_is_the_log_ratio_of_adjacent_steps_and_ignores_direction():
+    rel, T_world = _rel_and_world(3, 5)
     assert L.step_length_loss(rel, T_world, eps=0.0).item() < 1e-9
     # every step twice as long: |log 2| whatever the scene's scale
     long = rel.clone()
@@ -84,12 +88,7 @@ def test_step_length_loss_is_the_log_ratio_of_adjacent_steps_and_ignores_directi
 
 
 def test_step_consistency_loss_forgives_one_scale_per_clip_not_a_wandering_one():
-    g = torch.Generator().manual_seed(4)
-    rel = _rand_T(g, 6)[None]
-    world = [torch.eye(4, dtype=torch.float64)]
-    for k in range(6):
-        world.append(world[-1] @ rel[0, k])
-    T_world = torch.stack(world)[None]
+    rel, T_world = _rel_and_world(4, 6)
     long = rel.clone()
     long[..., :3, 3] *= 3.0  # the whole clip 3x: Sim(3) forgives it
     assert L.step_consistency_loss(long, T_world, eps=0.0).item() < 1e-9
