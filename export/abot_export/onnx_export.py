@@ -73,18 +73,23 @@ def export_package(
     source: dict | None = None,
     progress=None,
     map_conf: float | None = None,
+    step_smooth_s: float | None = None,
 ) -> dict:
     """Export ``model`` as a package in ``out_dir``; returns the manifest.
     ``map_conf``: the confidence threshold this model's maps should keep
     (measured by ``abot-edge heldout --recon-every``; ``run --conf`` defaults
-    to it)."""
+    to it). ``step_smooth_s``: the step-length filter's time constant this
+    model's ``run`` should use (measured by ``scripts/diag/step_smooth_sweep.py``;
+    ``run --step-smooth`` defaults to it)."""
     import onnx
-    from abot_edge.package import check_map_conf, sha256_file
+    from abot_edge.package import check_map_conf, check_step_smooth, sha256_file
 
     if precision not in PRECISIONS:
         raise ValueError(f"unknown {precision=}; one of {PRECISIONS}")
     if map_conf is not None:
         map_conf = check_map_conf(map_conf)  # before minutes of export, not after
+    if step_smooth_s is not None:
+        step_smooth_s = check_step_smooth(step_smooth_s)
     cfg: ModelConfig = model.cfg
     out = Path(out_dir)
     tmp = out.with_name(out.name + ".partial")
@@ -155,6 +160,8 @@ def export_package(
     }
     if map_conf is not None:
         manifest["map_conf"] = map_conf
+    if step_smooth_s is not None:
+        manifest["step_smooth_s"] = step_smooth_s
     (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
     if out.exists():
         shutil.rmtree(out)

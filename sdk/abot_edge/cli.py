@@ -92,10 +92,18 @@ def _track_mode(args) -> str | None:
     return None if mode in (None, "off") else mode
 
 
-def _step_smooth(args) -> float | None:
+def _step_smooth(args, package_dir=None) -> float | None:
+    """``--step-smooth`` as told; when not told and ``package_dir`` is given
+    (``run``, ``demo``), the package's own ``step_smooth_s``, else
+    ``stepfilter.DEFAULT_TAU_S``. 0: off (None)."""
     v = getattr(args, "step_smooth", None)
     if v is not None and not (v >= 0 and math.isfinite(v)):
         raise InputError(f"--step-smooth {v}: a time constant in seconds, >= 0 (0: off)")
+    if v is None and package_dir is not None:
+        from .package import load_package
+
+        own = load_package(package_dir, verify_checksums=False).step_smooth_s
+        v = DEFAULT_STEP_SMOOTH_S if own is None else own
     return v or None
 
 
@@ -122,7 +130,7 @@ def run_stream(args) -> dict:
         keep_image=loop or not args.pose_only,
         descriptors=loop,
         track_refine=_track_mode(args),
-        step_smooth_s=_step_smooth(args),
+        step_smooth_s=_step_smooth(args, args.model),
     )
     lc = None
     if loop:
@@ -368,6 +376,7 @@ def cmd_export(args) -> int:
         source,
         progress=lambda g, s: print(f"  {g}: {s:.1f}s", file=sys.stderr),
         map_conf=args.map_conf,
+        step_smooth_s=args.step_smooth,
     )
     sizes = {f: (Path(args.out) / f).stat().st_size for f in manifest["files"]}
     print(
@@ -434,6 +443,8 @@ def cmd_demo(args) -> int:
                     width=None,
                     precision="fp32",
                     out=str(model_dir),
+                    map_conf=None,
+                    step_smooth=None,
                 )
             )
         print("[demo] verifying the ONNX package against the PyTorch reference", file=sys.stderr)
@@ -844,7 +855,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="correct each pose with KLT tracks on the model's depth (default direction; off: the model's poses as "
         "they are; see models/MODEL_CARD.md)",
     )
-    r.add_argument("--step-smooth", type=float, default=DEFAULT_STEP_SMOOTH_S, help=STEP_SMOOTH_HELP)
+    r.add_argument(
+        "--step-smooth",
+        type=float,
+        default=None,
+        help=STEP_SMOOTH_HELP + f" (default: the package's step_smooth_s, else {DEFAULT_STEP_SMOOTH_S})",
+    )
     r.add_argument("--max-frames", type=int, default=None)
     r.add_argument("--stride", type=int, default=1)
     r.add_argument("--threads", type=int, default=None)
@@ -887,6 +903,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=None,
         help="the map confidence threshold this model's `run` should default to (measure it: heldout --recon-every)",
+    )
+    e.add_argument(
+        "--step-smooth",
+        type=float,
+        default=None,
+        help="the step-length filter time constant (s) this model's `run` should default to "
+        "(measure it: scripts/diag/step_smooth_sweep.py; 0: off)",
     )
     e.add_argument("--height", type=int, default=None)
     e.add_argument("--width", type=int, default=None)
@@ -1080,7 +1103,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--source", default="sim:room", help="sim[:SCENE[:TRAJ]], a video or a folder")
     d.add_argument("--max-frames", type=int, default=150)
     d.add_argument("--track-refine", default="direction", choices=(*TRACK_MODES, "off"), help="as in run")
-    d.add_argument("--step-smooth", type=float, default=DEFAULT_STEP_SMOOTH_S, help="as in run")
+    d.add_argument("--step-smooth", type=float, default=None, help="as in run")
     d.set_defaults(fn=cmd_demo)
     return p
 

@@ -49,6 +49,15 @@ def check_map_conf(value) -> float:
     return float(value)
 
 
+def check_step_smooth(value) -> float:
+    """A step-length filter time constant as a package may carry it
+    (``step_smooth_s``, ``abot_edge.stepfilter``): seconds >= 0 (0: the
+    filter off). Raises ``ValueError`` otherwise."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (0.0 <= value < float("inf")):
+        raise ValueError(f"step_smooth_s={value!r} must be a number of seconds >= 0 (0: no step-length filter)")
+    return float(value)
+
+
 @dataclass(frozen=True)
 class GraphSpec:
     name: str
@@ -105,6 +114,15 @@ class ModelPackage:
         (``export --map-conf``), else ``DEFAULT_MAP_CONF``."""
         return float(self.manifest.get("map_conf", DEFAULT_MAP_CONF))
 
+    @property
+    def step_smooth_s(self) -> float | None:
+        """The step-length filter's time constant this model's ``run`` should
+        use (``export --step-smooth``: a model whose step follows the speed
+        wants a shorter one); None when the package does not say (``run``
+        then uses ``stepfilter.DEFAULT_TAU_S``)."""
+        v = self.manifest.get("step_smooth_s")
+        return None if v is None else float(v)
+
 
 def load_package(
     model_dir: str | Path, verify_checksums: bool = True, resolution: tuple[int, int] | None = None
@@ -151,6 +169,8 @@ def load_package(
         )
     try:
         check_map_conf(manifest.get("map_conf", DEFAULT_MAP_CONF))
+        if manifest.get("step_smooth_s") is not None:
+            check_step_smooth(manifest["step_smooth_s"])
     except ValueError as e:
         raise PackageError(f"{str(mpath)!r}: {e}") from None
     files = manifest["files"]

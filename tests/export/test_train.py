@@ -268,10 +268,11 @@ def test_training_checkpoint_exports_and_verifies(tmp_path, clips):
     d = tr.save()
     pkg = tmp_path / "pkg"
     argv = ["export", "--checkpoint", str(d / "ema.safetensors"), "--out", str(pkg), "--map-conf", "0.25"]
-    assert main(argv) == 0
+    assert main([*argv, "--step-smooth", "0.3"]) == 0
     m = json.loads((pkg / "manifest.json").read_text())
     assert m["source"]["kind"] == "checkpoint" and len(m["source"]["sha256"]) == 64
     assert m["map_conf"] == 0.25  # run's --conf default for this package
+    assert m["step_smooth_s"] == 0.3  # and its --step-smooth default
     assert "refiner" in m["graphs"]  # stage II trained it
     assert main(["verify", str(pkg), "--frames", "10", "--checkpoint", str(d / "ema.safetensors")]) == 0
 

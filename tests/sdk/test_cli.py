@@ -46,6 +46,29 @@ def test_run_maps_at_the_packages_own_threshold_unless_told(tiny_package, video,
         load_package(pkg, verify_checksums=False)
 
 
+def test_run_filters_steps_at_the_packages_own_time_constant_unless_told(tiny_package, video, tmp_path):
+    import shutil
+
+    from abot_edge.errors import PackageError
+    from abot_edge.package import load_package
+    from abot_edge.stepfilter import DEFAULT_TAU_S
+
+    pkg = tmp_path / "pkg"
+    shutil.copytree(tiny_package, pkg)
+    man = json.loads((pkg / "manifest.json").read_text())
+    runs = {}
+    for name, own, extra in (("silent", None, []), ("own", 0.3, []), ("off", 0.3, ["--step-smooth", "0"])):
+        (pkg / "manifest.json").write_text(json.dumps({**man, **({"step_smooth_s": own} if own is not None else {})}))
+        out = tmp_path / name
+        argv = ["run", str(video), "--model", str(pkg), "--out", str(out), "--max-frames", "4", "--pose-only"]
+        assert main([*argv, "--track-refine", "off", *extra]) == 0
+        runs[name] = json.loads((out / "summary.json").read_text())["step_smooth_s"]
+    assert runs == {"silent": DEFAULT_TAU_S, "own": 0.3, "off": None}
+    (pkg / "manifest.json").write_text(json.dumps({**man, "step_smooth_s": -1}))
+    with pytest.raises(PackageError, match="step_smooth_s"):
+        load_package(pkg, verify_checksums=False)
+
+
 def test_run_on_video_writes_all_outputs(tiny_package, video, tmp_path, capsys):
     out = tmp_path / "run"
     rc = main(["run", str(video), "--model", str(tiny_package), "--out", str(out), "--max-frames", "20", "--npz"])
