@@ -6,7 +6,6 @@ import argparse
 import contextlib
 import json
 import logging
-import math
 import os
 import signal
 import sys
@@ -14,6 +13,7 @@ import time
 from pathlib import Path
 
 from .errors import AbotEdgeError, InputError
+from .package import check_step_smooth
 from .stepfilter import DEFAULT_TAU_S as DEFAULT_STEP_SMOOTH_S
 from .tracks import MODES as TRACK_MODES
 
@@ -92,19 +92,16 @@ def _track_mode(args) -> str | None:
     return None if mode in (None, "off") else mode
 
 
-def _step_smooth(args, package_dir=None) -> float | None:
-    """``--step-smooth`` as told; when not told and ``package_dir`` is given
-    (``run``, ``demo``), the package's own ``step_smooth_s``, else
-    ``stepfilter.DEFAULT_TAU_S``. 0: off (None)."""
+def _step_smooth(args, default: float | str | None = None) -> float | str | None:
+    """``--step-smooth`` as told (0: off), else ``default`` (``run``, ``demo``:
+    "auto", the package's own ``step_smooth_s`` or ``stepfilter.DEFAULT_TAU_S``)."""
     v = getattr(args, "step_smooth", None)
-    if v is not None and not (v >= 0 and math.isfinite(v)):
-        raise InputError(f"--step-smooth {v}: a time constant in seconds, >= 0 (0: off)")
-    if v is None and package_dir is not None:
-        from .package import load_package
-
-        own = load_package(package_dir, verify_checksums=False).step_smooth_s
-        v = DEFAULT_STEP_SMOOTH_S if own is None else own
-    return v or None
+    if v is None:
+        return default
+    try:
+        return check_step_smooth(v) or None
+    except ValueError as e:
+        raise InputError(f"--step-smooth {v}: {e}") from None
 
 
 def run_stream(args) -> dict:
@@ -130,7 +127,7 @@ def run_stream(args) -> dict:
         keep_image=loop or not args.pose_only,
         descriptors=loop,
         track_refine=_track_mode(args),
-        step_smooth_s=_step_smooth(args, args.model),
+        step_smooth_s=_step_smooth(args, default="auto"),
     )
     lc = None
     if loop:

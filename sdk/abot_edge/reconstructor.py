@@ -21,7 +21,7 @@ from .pinhole import focal_from_points
 from .preprocess import fit_to, to_rgb_float
 from .runtime import RuntimeConfig, make_session
 from .se3 import PoseChain, make_T, so3_exp, svd_orthogonalize, transform_points
-from .stepfilter import StepLengthFilter
+from .stepfilter import DEFAULT_TAU_S, StepLengthFilter
 from .tracks import TrackConfig, refine_step, to_gray_u8
 
 log = logging.getLogger(__name__)
@@ -180,9 +180,10 @@ class StreamingReconstructor:
     frame's depth (``abot_edge.tracks``); it runs the dense head on every
     frame (its outputs still follow ``pose_only`` / ``dense_every``).
     ``step_smooth_s``: the step-length filter's time constant in seconds
-    (``abot_edge.stepfilter``; None: each step keeps the length it came
-    with). Memory is fixed at construction: nothing grows with the length of the
-    stream.
+    (``abot_edge.stepfilter``; None or 0: each step keeps the length it came
+    with; "auto": the package's own ``step_smooth_s``, else
+    ``stepfilter.DEFAULT_TAU_S``, as ``run`` does). Memory is fixed at
+    construction: nothing grows with the length of the stream.
     """
 
     def __init__(
@@ -201,15 +202,18 @@ class StreamingReconstructor:
         descriptors: bool = False,
         refiner: bool = True,
         track_refine: str | TrackConfig | None = None,
-        step_smooth_s: float | None = None,
+        step_smooth_s: float | str | None = None,
     ):
         if dense_every < 1:
             raise ValueError(f"{dense_every=} must be >= 1")
         if isinstance(track_refine, str):
             track_refine = TrackConfig(mode=track_refine)
         self.track_cfg: TrackConfig | None = track_refine
-        self.step_filter = StepLengthFilter(step_smooth_s) if step_smooth_s else None
         self.package: ModelPackage = load_package(model_dir, verify_checksums=verify_checksums)
+        if step_smooth_s == "auto":
+            own = self.package.step_smooth_s
+            step_smooth_s = DEFAULT_TAU_S if own is None else own
+        self.step_filter = StepLengthFilter(step_smooth_s) if step_smooth_s else None
         self.rc = RuntimeConfig(provider=provider, threads=threads, fallback_to_cpu=fallback_to_cpu)
         self.pose_only = pose_only
         self.dense_every = dense_every

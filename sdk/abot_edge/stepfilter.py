@@ -24,14 +24,12 @@ is what the filter remembers when the camera moves on.
 The price is lag: after a real change of speed the length follows with the
 time constant ``tau_s``. ``tau_s`` was chosen on validation sequences; what
 it does on held-out, recorded and varied-speed motion is in the model card.
-numpy only; O(1) state.
+Pure Python; O(1) state.
 """
 
 from __future__ import annotations
 
 import math
-
-import numpy as np
 
 DEFAULT_TAU_S: float | None = 1.0  # run's default (s): models/MODEL_CARD.md, "Session 11"
 MIN_LEN = 1e-6  # a step shorter than this counts as this (log of zero)
@@ -65,5 +63,5 @@ class StepLengthFilter:
             self.log_speed = z
         else:
             g = 1.0 - math.exp(-dt / self.tau_s)
-            self.log_speed += g * float(np.clip(z - self.log_speed, -self.clip_log, self.clip_log))
+            self.log_speed += g * min(max(z - self.log_speed, -self.clip_log), self.clip_log)
         return math.exp(self.log_speed) * dt
