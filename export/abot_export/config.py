@@ -64,6 +64,9 @@ class ModelConfig:
     refiner_kernel: int = 3
     refiner_dilations: tuple[int, ...] = (1, 2, 4)
     use_refiner: bool = True
+    # ours: the refiner's window also corrects each step's length (a log
+    # residual ds; the refiner graph takes the initial translation, gives ds)
+    refiner_scale: bool = False
     # what a unit of the outputs (points, translations) is: "relative" = the
     # training clip's mean depth (Pi3/DUSt3R), so it drifts with the scene
     # along a stream; "metric" = metres of the training data (the paper's
@@ -75,6 +78,8 @@ class ModelConfig:
             raise ValueError("stem_coarse needs stem_prev=True and an even patch size")
         if self.stem_corr and not (self.stem_prev and self.patch % 2 == 0 and self.stem_corr > 0):
             raise ValueError("stem_corr (a radius > 0) needs stem_prev=True and an even patch size")
+        if self.refiner_scale and not self.use_refiner:
+            raise ValueError("refiner_scale is part of the refiner: it needs use_refiner=True")
         if self.units not in UNITS:
             raise ValueError(f"unknown units={self.units!r}; one of {UNITS}")
         if self.img_h % self.patch or self.img_w % self.patch:
@@ -262,6 +267,9 @@ PRESETS["edge-coarse"] = PRESETS["edge"].with_(name="edge-coarse", stem_coarse=T
 # + an explicit correlation of the pair: tokens that say how far the image moved
 PRESETS["edge-corr"] = PRESETS["edge-coarse"].with_(name="edge-corr", stem_corr=4)
 
+# + a refiner that also corrects each step's length from the window (session 12)
+PRESETS["edge-scale"] = PRESETS["edge"].with_(name="edge-scale", refiner_scale=True)
+
 # Measured parameter counts (total, and without the refiner); tests rebuild each
 # preset on the meta device and assert these.
 PARAM_COUNTS: dict[str, tuple[int, int]] = {
@@ -271,6 +279,7 @@ PARAM_COUNTS: dict[str, tuple[int, int]] = {
     "edge": (3_160_351, 2_934_812),
     "edge-coarse": (3_311_007, 3_085_468),
     "edge-corr": (3_321_759, 3_096_220),
+    "edge-scale": (3_169_056, 2_934_812),
     "large": (1_002_787_775, 998_033_180),
 }
 

@@ -216,6 +216,15 @@ class PoseHead(nn.Module):
         return self.proj(q)
 
 
+SCALE_MAX = 1.5  # refiner_scale: |ds| bound (natural log of the length factor)
+
+
+def step_features(trans: torch.Tensor, eps: float = 1e-3) -> torch.Tensor:
+    """``[N, 3]`` translation -> ``[N, 4]``: log(|t| + eps) and the unit direction."""
+    n = trans.norm(dim=-1, keepdim=True)
+    return torch.cat([torch.log(n + eps), trans / (n + 1e-6)], dim=-1)
+
+
 class RotationRefiner(nn.Module):
     """Motion-visual contextualised rotation refiner (paper Sec. "Rotation Refiner").
 
@@ -241,9 +250,19 @@ class RotationRefiner(nn.Module):
         self.tcn_h = nn.ModuleList([nn.Conv1d(D, D, self.kernel, dilation=d) for d in self.dilations])
         self.tcn_g = nn.ModuleList([nn.Conv1d(D, D, self.kernel, dilation=d) for d in self.dilations])
         self.phi_o = nn.Sequential(nn.Linear(D, D), nn.GELU(), nn.Linear(D, 3))
+        # cfg.refiner_scale: the same window also corrects the step's length
+        # (ours, not the paper's): phi_l embeds each pair's initial translation
+        # into its feature, phi_s reads a log-length residual ds off the TCN
+        self.scale = cfg.refiner_scale
+        if self.scale:
+            self.phi_l = nn.Sequential(nn.Linear(4, D), nn.GELU(), nn.Linear(D, D))
+            self.phi_s = nn.Sequential(nn.Linear(D, D), nn.GELU(), nn.Linear(D, 1))
 
-    def pair_feature(self, q: torch.Tensor, g_prev: torch.Tensor, g_cur: torch.Tensor) -> torch.Tensor:
-        """q ``[N, 4Dz]``, dense patch tokens ``[N, P, Dg]`` of both frames -> f ``[N, Dr]``."""
+    def pair_feature(
+        self, q: torch.Tensor, g_prev: torch.Tensor, g_cur: torch.Tensor, trans: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """q ``[N, 4Dz]``, dense patch tokens ``[N, P, Dg]`` of both frames
+        (and, with ``refiner_scale``, the initial translation ``[N, 3]``) -> f ``[N, Dr]``."""
         N = q.shape[0]
         f_m = self.phi_m(q)  # [N, Dr]
         query = self.phi_v(pairwise(g_prev.mean(1), g_cur.mean(1)))  # [N, Dr]
@@ -253,7 +272,12 @@ class RotationRefiner(nn.Module):
         kk = self.k_proj(ctx).view(N, -1, h, dh).transpose(1, 2)  # [N, h, 2P, dh]
         vv = self.v_proj(ctx).view(N, -1, h, dh).transpose(1, 2)  # [N, h, 2P, dh]
         f_v = self.out_proj(F.scaled_dot_product_attention(qq, kk, vv).reshape(N, h * dh))  # [N, Dr]
-        return self.phi_fuse(torch.cat([f_m, f_v], dim=-1))  # [N, Dr]
+        f = self.phi_fuse(torch.cat([f_m, f_v], dim=-1))  # [N, Dr]
+        if self.scale:
+            if trans is None:
+                raise ValueError("a refiner_scale refiner needs the pair's initial translation")
+            f = f + self.phi_l(step_features(trans))
+        return f
 
     def _tcn(self, convs: nn.ModuleList, x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
         # Invalid window positions are held at zero after every layer, exactly
@@ -263,13 +287,19 @@ class RotationRefiner(nn.Module):
             x = (x + F.gelu(y)) * valid
         return x[..., -1]  # [N, Dr]
 
-    def temporal(self, window: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-        """window ``[N, K, Dr]`` (oldest first, current last), valid ``[N, K]`` -> dw ``[N, 3]``."""
+    def temporal(self, window: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """window ``[N, K, Dr]`` (oldest first, current last), valid ``[N, K]``
+        -> (dw ``[N, 3]``, ds ``[N, 1]`` with ``refiner_scale``, else None).
+
+        ds is the log of the factor the initial translation is scaled by,
+        bounded to +-SCALE_MAX (a factor of at most e^1.5 = 4.5 either way)."""
         v = valid.to(window.dtype)[:, None, :]  # [N, 1, K]
         x = window.transpose(1, 2) * v  # [N, Dr, K]
         h = self._tcn(self.tcn_h, x, v)
         g = self._tcn(self.tcn_g, x, v)
-        return self.phi_o(h * torch.sigmoid(g))  # [N, 3]
+        y = h * torch.sigmoid(g)  # [N, Dr]
+        ds = SCALE_MAX * torch.tanh(self.phi_s(y) / SCALE_MAX) if self.scale else None
+        return self.phi_o(y), ds
 
 
 @dataclass
@@ -356,14 +386,20 @@ class ABotRecon(nn.Module):
             if self.refiner is not None:  # and the refiner at exactly a zero residual: a package
                 # exported before stage II (the refiner untrained) must not rotate the pose at random
                 # (measured with the He-init MLPs and a 0.1x last layer: 17 deg RPE_r on held-out)
-                nn.init.zeros_(self.refiner.phi_o[-1].weight)
-                nn.init.zeros_(self.refiner.phi_o[-1].bias)
+                last = [self.refiner.phi_o[-1]]
+                if self.refiner.scale:  # the step's length and the features untouched until trained
+                    last += [self.refiner.phi_s[-1], self.refiner.phi_l[-1]]
+                for lin in last:
+                    nn.init.zeros_(lin.weight)
+                    nn.init.zeros_(lin.bias)
 
     def _plain_mlps(self) -> list[nn.Module]:
         mlps = [self.pose_head.proj, self.camera_head.more_mlps]
         if self.refiner is not None:
             r = self.refiner
             mlps += [r.phi_m, r.phi_v, r.phi_fuse, r.phi_o]
+            if r.scale:
+                mlps += [r.phi_l, r.phi_s]
         return mlps
 
     # -------------------------------------------------------------- per frame
@@ -543,8 +579,10 @@ class ABotRecon(nn.Module):
           z           ``[B, S, Dz]``     frame pose descriptors
           patches     ``[B, S, P, C]``   encoder patch tokens
           rot_init    ``[B, S-1, 3, 3]`` R~_{i-1<-i}, i = 1..S-1
-          trans       ``[B, S-1, 3]``    t_{i-1<-i} (model units)
+          trans_init  ``[B, S-1, 3]``    t~_{i-1<-i} (model units), the pose head's
+          trans       ``[B, S-1, 3]``    refined t^_{i-1<-i} = t~ exp(ds)
           dw          ``[B, S-1, 3]``    refiner axis-angle residual (rad); zeros without refiner
+          ds          ``[B, S-1, 1]``    refiner log step-length residual; zeros without refiner_scale
           rot         ``[B, S-1, 3, 3]`` refined R^_{i-1<-i} = R~ Exp(dw)
           T_prev_cur  ``[B, S-1, 4, 4]`` refined T_{i-1<-i}
         """
@@ -565,18 +603,22 @@ class ABotRecon(nn.Module):
         rot_init = svd_orthogonalize(rot9).view(B, S - 1, 3, 3)
         if self.refiner is not None and refine and S > 1:
             g = hidden[:, cfg.n_special :].reshape(B, S, cfg.n_patches, -1)  # [B, S, P, 2D]
-            f = self.refiner.pair_feature(q, g[:, :-1].flatten(0, 1), g[:, 1:].flatten(0, 1)).view(B, S - 1, -1)
+            f = self.refiner.pair_feature(q, g[:, :-1].flatten(0, 1), g[:, 1:].flatten(0, 1), t)
+            f = f.view(B, S - 1, -1)
             K = cfg.window
             f_pad = torch.cat([f.new_zeros(B, K - 1, f.shape[-1]), f], dim=1)  # [B, K-1+S-1, Dr]
             idx = torch.arange(S - 1)[:, None] + torch.arange(K)[None, :]  # [S-1, K]
             windows = torch.stack([f_pad[:, j : j + S - 1] for j in range(K)], dim=2)  # [B, S-1, K, Dr]
             valid = (idx >= K - 1)[None].expand(B, -1, -1)  # [B, S-1, K]
-            dw = self.refiner.temporal(windows.flatten(0, 1), valid.flatten(0, 1)).view(B, S - 1, 3)
+            dw, ds = self.refiner.temporal(windows.flatten(0, 1), valid.flatten(0, 1))
+            dw = dw.view(B, S - 1, 3)
         else:
-            dw = rot_init.new_zeros(B, S - 1, 3)
+            dw, ds = rot_init.new_zeros(B, S - 1, 3), None
         rot = rot_init @ so3_exp(dw)
-        t = t.view(B, S - 1, 3)
-        out.update(rot_init=rot_init, trans=t, dw=dw, rot=rot, T_prev_cur=make_T(rot, t))
+        t_init = t.view(B, S - 1, 3)
+        ds = t_init.new_zeros(B, S - 1, 1) if ds is None else ds.view(B, S - 1, 1)
+        t = t_init * torch.exp(ds)
+        out.update(rot_init=rot_init, trans_init=t_init, trans=t, dw=dw, ds=ds, rot=rot, T_prev_cur=make_T(rot, t))
         return out
 
     def init_state(self) -> StreamState:
@@ -610,23 +652,26 @@ class ABotRecon(nn.Module):
         z = self.descriptor(hidden)
         g = hidden[:, cfg.n_special :]  # [B, P, 2D]
         out = {"points": points, "conf": conf, "z": z, "hidden": hidden}
-        out.update(rot_init=None, rot=None, trans=None, dw=None, T_prev_cur=None)
+        out.update(rot_init=None, rot=None, trans_init=None, trans=None, dw=None, ds=None, T_prev_cur=None)
         f_hist = state.f_hist
         if state.z_prev is not None:
             q, rot9, t = self.relative_pose(state.z_prev, z)
             rot_init = svd_orthogonalize(rot9)
             if self.refiner is not None:
-                f = self.refiner.pair_feature(q, state.g_prev, g)  # [B, Dr]
+                f = self.refiner.pair_feature(q, state.g_prev, g, t)  # [B, Dr]
                 hist = f_hist if f_hist is not None else f.new_zeros(B, 0, f.shape[-1])
                 m = hist.shape[1]
                 window = torch.cat([f.new_zeros(B, K - 1 - m, f.shape[-1]), hist, f[:, None]], dim=1)  # [B, K, Dr]
                 valid_w = torch.arange(K, device=f.device)[None].expand(B, K) >= K - 1 - m
-                dw = self.refiner.temporal(window, valid_w)
+                dw, ds = self.refiner.temporal(window, valid_w)
                 f_hist = torch.cat([hist, f[:, None]], dim=1)[:, -(K - 1) :]
             else:
-                dw = rot_init.new_zeros(B, 3)
+                dw, ds = rot_init.new_zeros(B, 3), None
             rot = rot_init @ so3_exp(dw)
-            out.update(rot_init=rot_init, rot=rot, trans=t, dw=dw, T_prev_cur=make_T(rot, t))
+            ds = t.new_zeros(B, 1) if ds is None else ds
+            t_ref = t * torch.exp(ds)
+            T = make_T(rot, t_ref)
+            out.update(rot_init=rot_init, rot=rot, trans_init=t, trans=t_ref, dw=dw, ds=ds, T_prev_cur=T)
         new_kv = []
         for (ck, cv), (k, v) in zip(cache, kv_new, strict=True):
             new_kv.append(
@@ -645,7 +690,7 @@ class ABotRecon(nn.Module):
 
 def without_refiner(model: ABotRecon) -> ABotRecon:
     """The same weights in a model whose config has no refiner (poses = the initial estimate)."""
-    cfg = model.cfg.with_(use_refiner=False)
+    cfg = model.cfg.with_(use_refiner=False, refiner_scale=False)
     state = {k: v for k, v in model.state_dict().items() if not k.startswith("refiner.")}
     out = build_model(cfg)
     out.load_state_dict(state, strict=True)

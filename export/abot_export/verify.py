@@ -41,7 +41,7 @@ def verify_package(
     model = reference_for(pkg, checkpoint)
     imgs = make_frames(frames, pkg.height, pkg.width, seed)
     state = model.init_state()
-    err = {"points_abs": 0.0, "points_rel": 0.0, "conf": 0.0, "pose": 0.0, "rot": 0.0, "trans": 0.0, "dw": 0.0}
+    err = dict.fromkeys(("points_abs", "points_rel", "conf", "pose", "rot", "trans", "dw", "ds"), 0.0)
     T_ref, T_sdk = [], []
     with torch.no_grad():
         for i in range(frames):
@@ -61,6 +61,8 @@ def verify_package(
                 err["trans"] = max(err["trans"], float(np.abs(r.T_prev_cur[:3, 3] - T[:3, 3]).max()))
                 dw_sdk = np.zeros(3) if r.dw is None else r.dw  # a package without a refiner: dw = 0
                 err["dw"] = max(err["dw"], float(np.abs(dw_sdk - o["dw"][0].numpy()).max()))
+                ds_sdk = 0.0 if r.ds is None else r.ds  # a refiner that does not correct the length: ds = 0
+                err["ds"] = max(err["ds"], abs(ds_sdk - float(o["ds"][0, 0])))
     err["pose"] = max(err["rot"], err["trans"])
     traj_ref = compose_chain(torch.from_numpy(np.stack(T_ref))[None])[0].numpy()
     traj_sdk = compose_chain(torch.from_numpy(np.stack(T_sdk))[None])[0].numpy()
@@ -71,6 +73,7 @@ def verify_package(
         "points_rel": err["points_rel"] <= tol["points_rel"],
         "conf": err["conf"] <= tol["conf"],
         "dw": err["dw"] <= tol["dw"],
+        "ds": err["ds"] <= tol["dw"],  # the refiner's other residual, at its tolerance
         "trajectory": err["trajectory"] <= tol["trajectory"],
     }
     return {

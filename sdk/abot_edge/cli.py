@@ -520,26 +520,30 @@ def cmd_train(args) -> int:
         # (and so the package's manifest) says which unit its outputs are in
         info["units"] = {"from": model.cfg.units, "to": args.units}
         model.cfg = model.cfg.with_(units=args.units)
-    tc = TrainConfig(
-        stage=args.stage,
-        steps=args.steps,
-        lr=args.lr,
-        clip_len=args.clip_len or 12,
-        batch=args.batch,
-        warmup=args.warmup,
-        seed=args.seed,
-        ckpt_every=args.ckpt_every,
-        adjacent_only=args.adjacent_only,
-        cpu_bf16=args.cpu_bf16,
-        weight_decay=args.weight_decay,
-        w_pose=args.w_pose,
-        w_len=args.w_len,
-        w_len_rel=args.w_len_rel,
-        conf_tau=args.conf_tau,
-        conf_align=args.conf_align,
-        w_flow=args.w_flow,
-        ema=args.ema,
-    )
+    try:
+        tc = TrainConfig(
+            stage=args.stage,
+            steps=args.steps,
+            lr=args.lr,
+            clip_len=args.clip_len or 12,
+            batch=args.batch,
+            warmup=args.warmup,
+            seed=args.seed,
+            ckpt_every=args.ckpt_every,
+            adjacent_only=args.adjacent_only,
+            refiner_only=args.refiner_only,
+            cpu_bf16=args.cpu_bf16,
+            weight_decay=args.weight_decay,
+            w_pose=args.w_pose,
+            w_len=args.w_len,
+            w_len_rel=args.w_len_rel,
+            conf_tau=args.conf_tau,
+            conf_align=args.conf_align,
+            w_flow=args.w_flow,
+            ema=args.ema,
+        )
+    except ValueError as e:
+        raise AbotEdgeError(f"train: {e}") from None
     torch.manual_seed(args.seed + int(os.environ.get("RANK", 0)))
     if int(os.environ.get("WORLD_SIZE", 1)) > 1:
         import torch.distributed as dist
@@ -958,11 +962,21 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument(
         "--mix",
         default="synthetic",
-        choices=["synthetic", "with-real", "drives", "drive-heavy", "drive-paired", "varied", "varied-heavy"],
+        choices=[
+            "synthetic",
+            "with-real",
+            "drives",
+            "drive-heavy",
+            "drive-paired",
+            "varied",
+            "varied-heavy",
+            "with-real-varied",
+        ],
         help="simulated trajectories: synthetic walks/drives/orbits, + recorded ones (TUM fr1/xyz, EuRoC V1_02), "
         "street drives only, synthetic with 3x the drives, or a street drive and a synthetic clip in turn "
         "(with --batch 2: one of each in every step); varied / varied-heavy: synthetic / 3x drives, the drives "
-        "with speeds that change and stop (stage P draws its clips from the mix too)",
+        "with speeds that change and stop; with-real-varied: with-real plus as many varied drives as constant ones "
+        "(stage P draws its clips from the mix too)",
     )
     t.add_argument(
         "--units",
@@ -971,6 +985,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="output unit: the clip's mean depth (relative) or metres (metric); default: the --init's, else relative",
     )
     t.add_argument("--adjacent-only", action="store_true", help="ablation: adjacent-pair pose loss only")
+    t.add_argument(
+        "--refiner-only",
+        action="store_true",
+        help="stage II: train the refiner alone, the rest frozen (e.g. a refiner grown with --extend)",
+    )
     t.add_argument("--cpu-bf16", action="store_true")
     t.add_argument("--weight-decay", type=float, default=0.05, help="AdamW decoupled weight decay")
     t.add_argument("--w-pose", type=float, default=1.0, help="weight of the pose loss against points and normals")

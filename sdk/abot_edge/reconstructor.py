@@ -33,7 +33,9 @@ class FrameResult:
 
     ``T_world_cam`` ``[4, 4]`` camera-to-world; ``T_prev_cur`` ``[4, 4]``
     (None on the first frame after a reset); ``dw`` ``[3]`` refiner residual
-    (rad); ``points_cam`` ``[H, W, 3]`` float32 in the camera frame (OpenCV
+    (rad); ``ds`` the refiner's log step-length residual (packages whose
+    refiner corrects the length; the step was scaled by exp(ds));
+    ``points_cam`` ``[H, W, 3]`` float32 in the camera frame (OpenCV
     axes, model units); ``conf`` ``[H, W]`` sigmoid confidence;
     ``points_world`` ``[H, W, 3]``; ``image`` ``[H, W, 3]`` the model input;
     ``descriptor`` ``[D]`` float32 mean of the encoder's patch tokens (place
@@ -50,6 +52,7 @@ class FrameResult:
     T_world_cam: np.ndarray
     T_prev_cur: np.ndarray | None = None
     dw: np.ndarray | None = None
+    ds: float | None = None
     points_cam: np.ndarray | None = None
     conf: np.ndarray | None = None
     points_world: np.ndarray | None = None
@@ -263,6 +266,8 @@ class StreamingReconstructor:
             self._f_valid = z(r_in["f_valid"])
             self._dw = z(g["refiner"].outputs["dw"])
             self._f = z(g["refiner"].outputs["f"])
+            # a refiner that also corrects the step's length (config refiner_scale)
+            self._ds = z(g["refiner"].outputs["ds"]) if "ds" in g["refiner"].outputs else None
         enc_in = {"image": self._image}
         if self._stem_prev:
             enc_in["image_prev"] = self._image_prev
@@ -386,28 +391,33 @@ class StreamingReconstructor:
         lat["decoder_step"] = self._dec.run()
         self.ring.commit()
 
-        T_prev_cur = dw = None
+        T_prev_cur = dw = ds = None
         if n > 0:
             R = svd_orthogonalize(self._rot9[0].astype(np.float64))
+            t = self._trans[0].astype(np.float64)
             if self._ref is not None:
-                self._ref.bind(
-                    {
-                        "q": self._q,
-                        "hidden_prev": prev,
-                        "hidden": cur,
-                        "f_hist": self._f_hist,
-                        "f_valid": self._f_valid,
-                    },
-                    {"dw": self._dw, "f": self._f},
-                )
+                r_in = {
+                    "q": self._q,
+                    "hidden_prev": prev,
+                    "hidden": cur,
+                    "f_hist": self._f_hist,
+                    "f_valid": self._f_valid,
+                }
+                r_out = {"dw": self._dw, "f": self._f}
+                if self._ds is not None:
+                    r_in["trans"], r_out["ds"] = self._trans, self._ds
+                self._ref.bind(r_in, r_out)
                 lat["refiner"] = self._ref.run()
                 dw = self._dw[0].astype(np.float64)
                 R = R @ so3_exp(dw)
+                if self._ds is not None:
+                    ds = float(self._ds[0, 0])
+                    t = t * np.exp(ds)
                 self._f_hist[:-1] = self._f_hist[1:]
                 self._f_valid[:-1] = self._f_valid[1:]
                 self._f_hist[-1] = self._f[0]
                 self._f_valid[-1] = 1.0
-            T_prev_cur = make_T(R, self._trans[0].astype(np.float64))
+            T_prev_cur = make_T(R, t)
         track_info = gray = None
         if self.track_cfg is not None:
             t0 = time.perf_counter()
@@ -433,6 +443,7 @@ class StreamingReconstructor:
             T_world_cam=T_world_cam,
             T_prev_cur=T_prev_cur,
             dw=dw,
+            ds=ds,
             tracks=track_info,
             step_length_raw=step_raw,
             latency_ms=lat,

@@ -112,8 +112,10 @@ def test_documented_output_shapes(tiny):
         "z": (B, S, cfg.camera_dim),
         "patches": (B, S, cfg.n_patches, cfg.enc_dim),
         "rot_init": (B, S - 1, 3, 3),
+        "trans_init": (B, S - 1, 3),
         "trans": (B, S - 1, 3),
         "dw": (B, S - 1, 3),
+        "ds": (B, S - 1, 1),
         "rot": (B, S - 1, 3, 3),
         "T_prev_cur": (B, S - 1, 4, 4),
     }
@@ -185,7 +187,7 @@ def test_own_checkpoint_round_trip(tmp_path, tiny):
 
 
 def test_config_presets_and_errors():
-    assert set(PRESETS) == {"tiny", "small", "base", "edge", "edge-coarse", "edge-corr", "large"}
+    assert set(PRESETS) == {"tiny", "small", "base", "edge", "edge-coarse", "edge-corr", "edge-scale", "large"}
     assert ModelConfig.from_dict(PRESETS["small"].to_dict()) == PRESETS["small"]
     with pytest.raises(ValueError, match="unknown config"):
         get_config("huge")
@@ -193,6 +195,8 @@ def test_config_presets_and_errors():
         ModelConfig(img_h=100)
     with pytest.raises(ValueError, match="unknown config keys"):
         ModelConfig.from_dict({"nope": 1})
+    with pytest.raises(ValueError, match="refiner_scale"):
+        ModelConfig(use_refiner=False, refiner_scale=True)
 
 
 def test_model_info_tiny_counts_and_flops():
@@ -337,3 +341,37 @@ def test_extend_grows_a_checkpoint_without_changing_it(tmp_path):
     assert torch.equal(a["T_prev_cur"], b["T_prev_cur"]) and torch.equal(a["points"], b["points"])
     with pytest.raises(ValueError, match="does not extend"):  # dropping a module is not growth
         make_model(base.with_(stem_coarse=False), str(tmp_path / "m.safetensors"), None, 0, extend_to=True)
+
+
+def test_scale_refiner_grows_without_change_then_streams_like_the_clip(tmp_path):
+    """refiner_scale: grown from a checkpoint it changes nothing until trained;
+    trained (random last layers here) it scales each step by exp(ds), |ds| <=
+    SCALE_MAX, the same in the streaming and the clip forward."""
+    from abot_export.checkpoint import save_checkpoint
+    from abot_export.model import SCALE_MAX
+    from abot_export.train.trainer import make_model
+
+    base = get_config("tiny").with_(window=4, units="metric")
+    model = build_model(base, seed=3)
+    save_checkpoint(model, tmp_path / "m.safetensors")
+    grown, info = make_model(base.with_(refiner_scale=True), str(tmp_path / "m.safetensors"), None, 0, extend_to=True)
+    assert sorted({k.split(".")[1] for k in info["extended"]["new_tensors"]}) == ["phi_l", "phi_s"]
+    imgs = _clip(base, 7, seed=2)
+    with torch.no_grad():
+        a, b = model.forward_sequence(imgs), grown.forward_sequence(imgs)
+    assert torch.equal(a["T_prev_cur"], b["T_prev_cur"]) and torch.equal(b["ds"], torch.zeros_like(b["ds"]))
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for lin in (grown.refiner.phi_s[-1], grown.refiner.phi_l[-1]):
+            lin.weight.copy_(torch.randn(lin.weight.shape, generator=g) * 3.0)
+        seq = grown.forward_sequence(imgs)
+    ds = seq["ds"][..., 0]
+    assert ds.abs().max() > 0.05 and ds.abs().max() <= SCALE_MAX
+    ratio = seq["trans"].norm(dim=-1) / seq["trans_init"].norm(dim=-1)
+    assert torch.allclose(ratio, torch.exp(ds), rtol=1e-5)
+    outs, _ = _stream(grown, imgs)
+    for i in range(1, imgs.shape[1]):
+        assert torch.allclose(outs[i]["ds"][0], seq["ds"][0, i - 1], atol=1e-5), i
+        assert torch.allclose(outs[i]["T_prev_cur"][0], seq["T_prev_cur"][0, i - 1], atol=1e-5), i
+    with pytest.raises(ValueError, match="initial translation"):
+        grown.refiner.pair_feature(seq["z"].new_zeros(1, 4 * base.camera_dim), outs[0]["hidden"], outs[0]["hidden"])

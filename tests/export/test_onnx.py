@@ -127,6 +127,37 @@ def test_coarse_stem_package_verifies(tmp_path, corr):
     assert report["ok"], report
 
 
+def test_scale_refiner_package_verifies_and_scales_the_step(tmp_path):
+    """A refiner that corrects the step's length: the graph takes the initial
+    translation and gives ds; the SDK scales the step by exp(ds) like PyTorch."""
+    import torch
+    from abot_edge import StreamingReconstructor
+    from abot_edge.package import load_package
+    from abot_export.checkpoint import file_sha256, save_checkpoint
+    from abot_export.config import get_config
+    from abot_export.model import build_model
+    from abot_export.onnx_export import export_package
+
+    cfg = get_config("tiny").with_(window=4, refiner_scale=True)
+    model = build_model(cfg, seed=5, init="unit")
+    g = torch.Generator().manual_seed(1)
+    with torch.no_grad():
+        for lin in (model.refiner.phi_s[-1], model.refiner.phi_l[-1]):
+            lin.weight.copy_(torch.randn(lin.weight.shape, generator=g) * 3.0)
+    ckpt = tmp_path / "scale.safetensors"
+    save_checkpoint(model, ckpt)
+    export_package(model, tmp_path / "scale", "fp32", source={"kind": "checkpoint", "sha256": file_sha256(ckpt)})
+    pkg = load_package(tmp_path / "scale")
+    assert "trans" in pkg.graphs["refiner"].inputs and pkg.graphs["refiner"].outputs["ds"] == [1, 1]
+    report = verify_package(tmp_path / "scale", frames=10, checkpoint=str(ckpt))
+    assert report["ok"], report["max_abs_error"]
+    rec = StreamingReconstructor(tmp_path / "scale", pose_only=True)
+    rng = np.random.default_rng(0)
+    res = [rec.step(rng.integers(0, 255, (cfg.img_h, cfg.img_w, 3), np.uint8)) for _ in range(5)]
+    assert res[0].ds is None and all(r.ds is not None for r in res[1:])
+    assert max(abs(r.ds) for r in res[1:]) > 0.05
+
+
 @pytest.mark.slow
 def test_export_large_random_init(tmp_path):
     """~1B parameters on this 2-core machine (minutes, ~10 GB RAM)."""

@@ -201,6 +201,22 @@ def test_stage_three_changes_only_the_conf_branch(tmp_path, clips):
     assert set(groups) == {"main", "refiner"}
 
 
+def test_refiner_only_trains_the_refiner_alone(tmp_path, clips):
+    model = build_model(CFG.with_(refiner_scale=True), seed=0)
+    before = {n: p.detach().clone() for n, p in model.named_parameters()}
+    tr = Trainer(model, TrainConfig(stage="II", steps=5, lr=1e-3, warmup=1, refiner_only=True, w_len_rel=1.0), tmp_path)
+    assert tr.group_names == ["refiner"]
+    for _ in range(2):
+        tr.train_step([clips[0]])
+    changed = {n for n, p in model.named_parameters() if not torch.equal(p, before[n])}
+    assert any(n.startswith("refiner.phi_s.") for n in changed)
+    assert changed and all(n.startswith("refiner.") for n in changed)
+    with pytest.raises(ValueError, match="stage II"):
+        TrainConfig(stage="I", refiner_only=True)
+    with pytest.raises(ValueError, match="w_flow"):
+        TrainConfig(stage="II", refiner_only=True, w_flow=0.1)
+
+
 def test_two_process_ddp_equals_single_process_doubled_batch(tmp_path, clips):
     batch = tmp_path / "clips.pt"
     torch.save(clips, batch)

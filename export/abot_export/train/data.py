@@ -120,6 +120,10 @@ TRAIN_MIX_DRIVE_HEAVY = TRAIN_MIX + 2 * TRAIN_MIX_DRIVES
 # instead of measuring it (session 9)
 TRAIN_MIX_VARIED = tuple(("street", "drive-varied") if m == ("street", "drive") else m for m in TRAIN_MIX)
 TRAIN_MIX_VARIED_HEAVY = TRAIN_MIX_VARIED + 2 * (("street", "drive-varied"),)
+# with-real and varied together: the recorded trajectories, the constant-speed
+# drives and as many drives whose speed changes (a refiner that corrects the
+# step's length must see steady and changing speeds alike)
+TRAIN_MIX_REAL_VARIED = TRAIN_MIX_REAL + (("street", "drive-varied"),)
 MIXES = {
     "synthetic": TRAIN_MIX,
     "with-real": TRAIN_MIX_REAL,
@@ -127,6 +131,7 @@ MIXES = {
     "drive-heavy": TRAIN_MIX_DRIVE_HEAVY,
     "varied": TRAIN_MIX_VARIED,
     "varied-heavy": TRAIN_MIX_VARIED_HEAVY,
+    "with-real-varied": TRAIN_MIX_REAL_VARIED,
 }
 # mixes drawn as interleaved streams: with --batch 2, every step holds one
 # clip of each (a drive and a clip of the synthetic mix), so the gradient

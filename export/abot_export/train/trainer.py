@@ -48,6 +48,7 @@ class TrainConfig:
     conf_tau: float = 0.1  # stage III: a pixel is 'confident' when its relative point error is below this
     conf_align: bool = False  # stage III: that error after one median depth scale per frame
     adjacent_only: bool = False  # the ablation without composition
+    refiner_only: bool = False  # stage II: train the refiner alone (the rest frozen, its conf branch kept)
     w_flow: float = 0.0  # > 0: keep stage P's motion probes on the encoder tokens as an auxiliary loss
     ema: float = 0.999
     grad_clip: float = 1.0
@@ -60,6 +61,10 @@ class TrainConfig:
     def __post_init__(self):
         if self.stage not in STAGES:
             raise ValueError(f"unknown stage={self.stage!r}; one of {STAGES}")
+        if self.refiner_only and self.stage != "II":
+            raise ValueError(f"refiner_only trains stage II's refiner; stage={self.stage!r}")
+        if self.refiner_only and self.w_flow > 0:
+            raise ValueError("refiner_only freezes the encoder: its motion probes (w_flow > 0) have nothing to train")
 
 
 def lr_at(step: int, tc: TrainConfig, peak: float) -> float:
@@ -69,9 +74,10 @@ def lr_at(step: int, tc: TrainConfig, peak: float) -> float:
     return tc.lr_min + 0.5 * (peak - tc.lr_min) * (1 + math.cos(math.pi * p))
 
 
-def trainable(model: ABotRecon, stage: str) -> dict[str, list[nn.Parameter]]:
+def trainable(model: ABotRecon, stage: str, refiner_only: bool = False) -> dict[str, list[nn.Parameter]]:
     """Parameter groups per stage: I = all but refiner and conf branch;
-    II = refiner (own lr) + the rest but the conf branch; III = conf branch only."""
+    II = refiner (own lr) + the rest but the conf branch (``refiner_only``:
+    the refiner alone); III = conf branch only."""
     groups: dict[str, list[nn.Parameter]] = {"main": [], "refiner": []}
     for name, p in model.named_parameters():
         is_conf = name.startswith(CONF_BRANCH)
@@ -79,7 +85,7 @@ def trainable(model: ABotRecon, stage: str) -> dict[str, list[nn.Parameter]]:
         use = (
             (stage == "III" and is_conf)
             or (stage == "I" and not (is_conf or is_ref))
-            or (stage == "II" and not is_conf)
+            or (stage == "II" and (is_ref if refiner_only else not is_conf))
         )
         p.requires_grad_(use)
         if use:
@@ -183,7 +189,7 @@ class Trainer:
         self.rank = int(os.environ.get("RANK", 0))
         self.world = int(os.environ.get("WORLD_SIZE", 1))
         self.model = model.to(self.device).train()
-        groups = trainable(self.model, tc.stage)
+        groups = trainable(self.model, tc.stage, tc.refiner_only)
         self.probe = None
         if tc.w_flow > 0:
             from .motion import MotionProbe
