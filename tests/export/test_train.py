@@ -407,3 +407,35 @@ def test_conf_target_with_a_per_frame_scale_ignores_the_frames_metric_scale():
     plain = L.conf_loss(sure, pred, g, valid, 0.1)
     assert aligned < 1e-3 < 0.3 < plain  # half the pixels are wrongly 'sure' unaligned
     assert L.conf_loss(sure, g, g, valid, 0.1) == pytest.approx(aligned.item(), abs=1e-6)
+
+
+def test_train_cli_grows_a_scale_refiner_and_trains_it_alone(tmp_path, monkeypatch, capsys):
+    """`train --config edge-scale --extend --refiner-only --mix with-real-varied`:
+    the checkpoint grows the length head, the trainer is told to train the
+    refiner alone on the mix with recorded and varied-speed trajectories; a
+    refiner-only stage I is a clear error."""
+    import abot_export.train.trainer as trainer
+    from abot_edge.cli import main
+    from abot_export.checkpoint import save_checkpoint
+    from abot_export.train.data import MIXES
+
+    save_checkpoint(build_model(get_config("tiny").with_(window=4), seed=0), tmp_path / "m.safetensors")
+    seen = {}
+
+    def fake_fit(model, tc, data, out, **kw):
+        seen.update(model=model, tc=tc, data=data)
+        return type("T", (), {"step": 0})()
+
+    monkeypatch.setattr(trainer, "fit", fake_fit)
+    base = ["train", "--init", str(tmp_path / "m.safetensors"), "--steps", "2", "--out", str(tmp_path / "r")]
+    # tiny + refiner_scale is not a preset: the test registers one for --config to name
+    from abot_export import config
+
+    monkeypatch.setitem(config.PRESETS, "tiny-scale", get_config("tiny").with_(window=4, refiner_scale=True))
+    args = [*base, "--config", "tiny-scale", "--extend", "--stage", "II", "--refiner-only", "--mix", "with-real-varied"]
+    assert main(args) == 0
+    assert seen["tc"].refiner_only and seen["model"].cfg.refiner_scale
+    assert seen["data"].mix == MIXES["with-real-varied"]
+    assert ("street", "drive-varied") in seen["data"].mix and ("street", "drive") in seen["data"].mix
+    assert main([*base, "--stage", "I", "--refiner-only"]) == 2
+    assert "refiner_only" in capsys.readouterr().err
