@@ -525,6 +525,7 @@ def cmd_train(args) -> int:
             stage=args.stage,
             steps=args.steps,
             lr=args.lr,
+            lr_refiner=args.lr_refiner,
             clip_len=args.clip_len or 12,
             batch=args.batch,
             warmup=args.warmup,
@@ -985,6 +986,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="output unit: the clip's mean depth (relative) or metres (metric); default: the --init's, else relative",
     )
     t.add_argument("--adjacent-only", action="store_true", help="ablation: adjacent-pair pose loss only")
+    t.add_argument("--lr-refiner", type=float, default=2.5e-4, help="stage II: the refiner's peak learning rate")
     t.add_argument(
         "--refiner-only",
         action="store_true",

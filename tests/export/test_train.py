@@ -433,8 +433,8 @@ def test_train_cli_grows_a_scale_refiner_and_trains_it_alone(tmp_path, monkeypat
 
     monkeypatch.setitem(config.PRESETS, "tiny-scale", get_config("tiny").with_(window=4, refiner_scale=True))
     args = [*base, "--config", "tiny-scale", "--extend", "--stage", "II", "--refiner-only", "--mix", "with-real-varied"]
-    assert main(args) == 0
-    assert seen["tc"].refiner_only and seen["model"].cfg.refiner_scale
+    assert main([*args, "--lr-refiner", "1e-4"]) == 0
+    assert seen["tc"].refiner_only and seen["model"].cfg.refiner_scale and seen["tc"].lr_refiner == 1e-4
     assert seen["data"].mix == MIXES["with-real-varied"]
     assert ("street", "drive-varied") in seen["data"].mix and ("street", "drive") in seen["data"].mix
     assert main([*base, "--stage", "I", "--refiner-only"]) == 2
