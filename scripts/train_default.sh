@@ -63,3 +63,34 @@ train --stage III --steps 1200 --lr 3e-4 --warmup 30 --clip-len 10 --sim-fps 15 
   --mix with-real --conf-tau 0.1 --conf-align --data sim:880000 --init runs/edge_s10_II/final/ema.safetensors \
   --out runs/edge_s10_IIIa
 [ -d runs/edge_s10_IIIa/final ] || cp -r runs/edge_s10_IIIa/last runs/edge_s10_IIIa/final
+# sessions 10-12, the shipped default since session 12 (one thread each: THREADS=1):
+# P10   stage P on varied-speed drives from S10's package (with S10 II's motion probe beside it)
+# I14   stage I (adjacent, metric) on the new encoder, log step-length loss
+# IIc30v stage II: fresh refiner, composition + step-length + step-consistency losses, varied drives
+# real  the same losses on with-real (constant-speed drives and the recorded trajectories)
+# IIIa  stage III aligned (confidence only)
+# S12   edge-scale: the refiner grown by a step-length head (--extend), trained alone
+#       (--refiner-only: every other tensor stays IIIa's) on with-real + varied drives
+mkdir -p /tmp/p10_init
+cp runs/edge_s10_IIIa/final/ema.safetensors runs/edge_s10_II/final/probe.safetensors /tmp/p10_init/
+train --stage P --steps 2500 --lr 2e-4 --warmup 50 --sim-fps 30 --interval 1,4 --ema 0.999 --mix varied-heavy \
+  --data sim:980000 --init /tmp/p10_init/ema.safetensors --out runs/edge_s10_P10
+[ -d runs/edge_s10_P10/final ] || cp -r runs/edge_s10_P10/last runs/edge_s10_P10/final
+train --stage I --steps 2000 --lr 1.5e-4 --warmup 50 --clip-len 10 --sim-fps 30 --interval 1,4 --w-flow 0.05 \
+  --w-len 0.2 --adjacent-only --units metric --ema 0.999 --mix varied-heavy --data sim:620000 \
+  --init runs/edge_s10_P10/final/ema.safetensors --out runs/edge_s11_I14
+train --stage II --steps 1000 --lr 4e-5 --warmup 20 --clip-len 10 --sim-fps 30 --interval 1,4 --w-flow 0.05 \
+  --w-len 0.2 --w-len-rel 3.0 --units metric --ema 0.99 --mix varied --data sim:670000 \
+  --init runs/edge_s11_I14/last/model.safetensors --reinit refiner --out runs/edge_s11_I14_IIc30v
+train --stage II --steps 800 --lr 3e-5 --warmup 20 --clip-len 10 --sim-fps 30 --interval 1,2 --w-flow 0.05 \
+  --w-len 0.2 --w-len-rel 3.0 --units metric --ema 0.99 --mix with-real --data sim:680000 \
+  --init runs/edge_s11_I14_IIc30v/last/ema.safetensors --out runs/edge_s11_IIc30v_real
+[ -d runs/edge_s11_IIc30v_real/final ] || cp -r runs/edge_s11_IIc30v_real/last runs/edge_s11_IIc30v_real/final
+train --stage III --steps 1200 --lr 3e-4 --warmup 30 --clip-len 10 --sim-fps 15 --interval 1,2 --ema 0.99 \
+  --mix with-real --conf-tau 0.1 --conf-align --data sim:880000 \
+  --init runs/edge_s11_IIc30v_real/final/ema.safetensors --out runs/edge_s11_IIc30v_real_IIIa
+[ -d runs/edge_s11_IIc30v_real_IIIa/final ] || cp -r runs/edge_s11_IIc30v_real_IIIa/last runs/edge_s11_IIc30v_real_IIIa/final
+train --config edge-scale --extend --stage II --refiner-only --steps 3000 --warmup 50 --clip-len 16 --sim-fps 15 \
+  --interval 1,2 --w-len 0.2 --w-len-rel 3.0 --units metric --ema 0.99 --mix with-real-varied --data sim:910000 \
+  --init runs/edge_s11_IIc30v_real_IIIa/final/ema.safetensors --out runs/edge_s12_scale_A
+[ -d runs/edge_s12_scale_A/final ] || cp -r runs/edge_s12_scale_A/last runs/edge_s12_scale_A/final

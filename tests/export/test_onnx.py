@@ -189,4 +189,7 @@ def test_shipped_default_model_verifies_against_its_checkpoint():
     ckpt = found[0]
     report = verify_package(pkg, frames=14, checkpoint=str(ckpt))
     assert report["ok"], report
-    assert json.loads((pkg / "manifest.json").read_text())["config"]["name"] == "edge"
+    m = json.loads((pkg / "manifest.json").read_text())
+    # session 12's default: the refiner also corrects the step's length
+    assert m["config"]["name"] == "edge-scale" and m["config"]["refiner_scale"]
+    assert "ds" in m["graphs"]["refiner"]["outputs"] and report["max_abs_error"]["ds"] <= m["tolerance"]["dw"]
