@@ -137,7 +137,8 @@ class OpenCVSource(FrameSource):
 
 
 def open_source(spec: str) -> FrameSource:
-    """``file.mp4`` | ``dir/`` | ``webcam:N`` | ``rtsp://...`` | ``http(s)://...`` | ``sim[:SCENE[:TRAJ]]``."""
+    """``file.mp4`` | ``dir/`` | ``webcam:N`` | ``rtsp://...`` | ``http(s)://...`` |
+    ``sim[:SCENE[:TRAJ]][?frames=N,seed=S,fps=F]``."""
     if spec.startswith("webcam:"):
         try:
             return OpenCVSource(int(spec.split(":", 1)[1]), live=True)
@@ -148,7 +149,10 @@ def open_source(spec: str) -> FrameSource:
     if spec == "sim" or spec.startswith("sim:"):
         from .sim import parse_sim_spec
 
-        return parse_sim_spec(spec)
+        try:
+            return parse_sim_spec(spec)
+        except ValueError as e:
+            raise SourceError(f"{spec=}: {e}") from None
     if spec == "oak" or spec.startswith("oak:"):
         from .oak import OakSource
 

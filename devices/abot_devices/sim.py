@@ -629,8 +629,23 @@ def _clip_near(C: np.ndarray) -> np.ndarray:
     return np.asarray(out)
 
 
+SIM_SPEC_OPTIONS = {"frames": ("n_frames", int), "seed": ("seed", int), "fps": ("fps", float)}
+
+
 def parse_sim_spec(spec: str, **kw) -> SimCamera:
-    """``sim`` | ``sim:SCENE`` | ``sim:SCENE:TRAJECTORY`` (e.g. ``sim:room:real:fr2_desk``)."""
+    """``sim`` | ``sim:SCENE`` | ``sim:SCENE:TRAJECTORY`` (e.g. ``sim:room:real:fr2_desk``),
+    each optionally followed by ``?frames=N,seed=S,fps=F`` (e.g. ``sim:loop?frames=400,seed=7``)."""
+    spec, _, opts = spec.partition("?")
+    for item in filter(None, opts.split(",")):
+        key, eq, value = item.partition("=")
+        if key not in SIM_SPEC_OPTIONS or not eq:
+            raise ValueError(f"sim option {item!r}: expected KEY=VALUE with KEY one of {sorted(SIM_SPEC_OPTIONS)}")
+        name, kind = SIM_SPEC_OPTIONS[key]
+        try:
+            kw[name] = kind(value)
+        except ValueError:
+            what = "an int" if kind is int else "a number"
+            raise ValueError(f"sim option {item!r}: {value!r} is not {what}") from None
     parts = spec.split(":")
     scene = parts[1] if len(parts) > 1 and parts[1] else "room"
     traj = ":".join(parts[2:]) or None

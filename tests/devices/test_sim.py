@@ -3,6 +3,7 @@ import numpy as np
 import pytest
 from abot_devices import open_source
 from abot_devices.sim import SCENES, SimCamera
+from abot_edge.errors import SourceError
 from abot_edge.se3 import inv_T, make_T, so3_exp
 
 
@@ -60,6 +61,16 @@ def test_sim_source_spec_and_frames():
     z = cam.poses[:, 2, 3]
     assert 0.25 < z.min() and z.max() < 0.45  # low quadruped viewpoint with gait bob
     assert z.std() > 1e-3
+
+
+def test_sim_source_spec_options():
+    src = open_source("sim:room:real:fr2_desk?frames=40,seed=7,fps=30")
+    assert src.trajectory == "real:fr2_desk" and src.n_frames == 40 and src.seed == 7 and src.fps == 30.0
+    assert open_source("sim:loop?seed=3").seed == 3 and open_source("sim:loop").seed == 0
+    with pytest.raises(SourceError, match="KEY=VALUE"):
+        open_source("sim:loop?length=400")
+    with pytest.raises(SourceError, match="not an int"):
+        open_source("sim:loop?frames=many")
 
 
 def test_loop_scene_revisits_and_street_does_not():
