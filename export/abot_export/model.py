@@ -230,7 +230,9 @@ class RotationRefiner(nn.Module):
 
     ``pair_feature``: f_i = phi_fuse([phi_m(q_i); CrossAttn(phi_v(R(mean G_{i-1},
     mean G_i)), [G_{i-1}; G_i])]). ``temporal``: a gated causal TCN over the
-    window [f_{i-K+1}..f_i] -> axis-angle residual dw_i (rad).
+    window [f_{i-K+1}..f_i] -> axis-angle residual dw_i (rad). With
+    ``cfg.refiner_scale`` (ours) f_i also embeds the pair's initial
+    translation and the same window gives a log step-length residual ds_i.
     """
 
     def __init__(self, cfg: ModelConfig):
