@@ -532,7 +532,8 @@ def cmd_train(args) -> int:
             seed=args.seed,
             ckpt_every=args.ckpt_every,
             adjacent_only=args.adjacent_only,
-            refiner_only=args.refiner_only,
+            refiner_only=args.refiner_only or args.length_only,
+            length_only=args.length_only,
             cpu_bf16=args.cpu_bf16,
             weight_decay=args.weight_decay,
             w_pose=args.w_pose,
@@ -986,6 +987,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="output unit: the clip's mean depth (relative) or metres (metric); default: the --init's, else relative",
     )
     t.add_argument("--adjacent-only", action="store_true", help="ablation: adjacent-pair pose loss only")
+    t.add_argument(
+        "--length-only",
+        action="store_true",
+        help="stage II: train only the refiner's step-length head (the rotation refiner and the rest frozen)",
+    )
     t.add_argument("--lr-refiner", type=float, default=2.5e-4, help="stage II: the refiner's peak learning rate")
     t.add_argument(
         "--refiner-only",

@@ -211,6 +211,18 @@ def test_refiner_only_trains_the_refiner_alone(tmp_path, clips):
     changed = {n for n, p in model.named_parameters() if not torch.equal(p, before[n])}
     assert any(n.startswith("refiner.phi_s.") for n in changed)
     assert changed and all(n.startswith("refiner.") for n in changed)
+    model = build_model(CFG.with_(refiner_scale=True), seed=0)
+    before = {n: p.detach().clone() for n, p in model.named_parameters()}
+    tc = TrainConfig(stage="II", steps=5, lr=1e-3, warmup=1, refiner_only=True, length_only=True, w_len_rel=1.0)
+    tr = Trainer(model, tc, tmp_path / "len")
+    for _ in range(2):
+        tr.train_step([clips[0]])
+    changed = {n for n, p in model.named_parameters() if not torch.equal(p, before[n])}
+    assert changed and all(n.startswith(("refiner.phi_l.", "refiner.phi_s.")) for n in changed)
+    with pytest.raises(ValueError, match="step-length head"):
+        trainable(build_model(CFG), "II", refiner_only=True, length_only=True)
+    with pytest.raises(ValueError, match="refiner_only run"):
+        TrainConfig(stage="II", length_only=True)
     with pytest.raises(ValueError, match="stage II"):
         TrainConfig(stage="I", refiner_only=True)
     with pytest.raises(ValueError, match="w_flow"):

@@ -22,6 +22,7 @@ from . import losses as L
 log = logging.getLogger(__name__)
 STAGES = ("I", "II", "III")
 CONF_BRANCH = ("conf_decoder.", "conf_head.")
+LENGTH_HEAD = ("refiner.phi_l.", "refiner.phi_s.")
 
 
 @dataclass(frozen=True)
@@ -49,6 +50,7 @@ class TrainConfig:
     conf_align: bool = False  # stage III: that error after one median depth scale per frame
     adjacent_only: bool = False  # the ablation without composition
     refiner_only: bool = False  # stage II: train the refiner alone (the rest frozen, its conf branch kept)
+    length_only: bool = False  # stage II: of the refiner, only its step-length head (phi_l, phi_s) trains
     w_flow: float = 0.0  # > 0: keep stage P's motion probes on the encoder tokens as an auxiliary loss
     ema: float = 0.999
     grad_clip: float = 1.0
@@ -63,6 +65,8 @@ class TrainConfig:
             raise ValueError(f"unknown stage={self.stage!r}; one of {STAGES}")
         if self.refiner_only and self.stage != "II":
             raise ValueError(f"refiner_only trains stage II's refiner; stage={self.stage!r}")
+        if self.length_only and not self.refiner_only:
+            raise ValueError("length_only is a refiner_only run that also freezes the rotation refiner")
         if self.refiner_only and self.w_flow > 0:
             raise ValueError("refiner_only freezes the encoder: its motion probes (w_flow > 0) have nothing to train")
 
@@ -74,14 +78,19 @@ def lr_at(step: int, tc: TrainConfig, peak: float) -> float:
     return tc.lr_min + 0.5 * (peak - tc.lr_min) * (1 + math.cos(math.pi * p))
 
 
-def trainable(model: ABotRecon, stage: str, refiner_only: bool = False) -> dict[str, list[nn.Parameter]]:
+def trainable(
+    model: ABotRecon, stage: str, refiner_only: bool = False, length_only: bool = False
+) -> dict[str, list[nn.Parameter]]:
     """Parameter groups per stage: I = all but refiner and conf branch;
     II = refiner (own lr) + the rest but the conf branch (``refiner_only``:
-    the refiner alone); III = conf branch only."""
+    the refiner alone; ``length_only``: its step-length head alone); III =
+    conf branch only."""
     groups: dict[str, list[nn.Parameter]] = {"main": [], "refiner": []}
+    if length_only and not getattr(model.refiner, "scale", False):
+        raise ValueError("length_only needs a refiner with a step-length head (config refiner_scale)")
     for name, p in model.named_parameters():
         is_conf = name.startswith(CONF_BRANCH)
-        is_ref = name.startswith("refiner.")
+        is_ref = name.startswith(LENGTH_HEAD if length_only else "refiner.")
         use = (
             (stage == "III" and is_conf)
             or (stage == "I" and not (is_conf or is_ref))
@@ -189,7 +198,7 @@ class Trainer:
         self.rank = int(os.environ.get("RANK", 0))
         self.world = int(os.environ.get("WORLD_SIZE", 1))
         self.model = model.to(self.device).train()
-        groups = trainable(self.model, tc.stage, tc.refiner_only)
+        groups = trainable(self.model, tc.stage, tc.refiner_only, tc.length_only)
         self.probe = None
         if tc.w_flow > 0:
             from .motion import MotionProbe
