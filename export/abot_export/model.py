@@ -618,8 +618,11 @@ class ABotRecon(nn.Module):
             dw, ds = rot_init.new_zeros(B, S - 1, 3), None
         rot = rot_init @ so3_exp(dw)
         t_init = t.view(B, S - 1, 3)
-        ds = t_init.new_zeros(B, S - 1, 1) if ds is None else ds.view(B, S - 1, 1)
-        t = t_init * torch.exp(ds)
+        if ds is None:  # no length head: the step keeps its length (ds reported as zeros)
+            t, ds = t_init, t_init.new_zeros(B, S - 1, 1)
+        else:
+            ds = ds.view(B, S - 1, 1)
+            t = t_init * torch.exp(ds)
         out.update(rot_init=rot_init, trans_init=t_init, trans=t, dw=dw, ds=ds, rot=rot, T_prev_cur=make_T(rot, t))
         return out
 
@@ -670,8 +673,8 @@ class ABotRecon(nn.Module):
             else:
                 dw, ds = rot_init.new_zeros(B, 3), None
             rot = rot_init @ so3_exp(dw)
+            t_ref = t if ds is None else t * torch.exp(ds)
             ds = t.new_zeros(B, 1) if ds is None else ds
-            t_ref = t * torch.exp(ds)
             T = make_T(rot, t_ref)
             out.update(rot_init=rot_init, rot=rot, trans_init=t, trans=t_ref, dw=dw, ds=ds, T_prev_cur=T)
         new_kv = []
