@@ -136,9 +136,14 @@ class OpenCVSource(FrameSource):
             index += 1
 
 
-def open_source(spec: str) -> FrameSource:
+def open_source(spec: str, layout: str | None = None) -> FrameSource:
     """``file.mp4`` | ``dir/`` | ``webcam:N`` | ``rtsp://...`` | ``http(s)://...`` |
-    ``sim[:SCENE[:TRAJ]][?frames=N,seed=S,fps=F]``."""
+    ``sim[:SCENE[:TRAJ]][?frames=N,seed=S,fps=F]``.
+
+    A folder in a dataset layout (7-Scenes, TartanAir, EuRoC, KITTI, TUM RGB-D;
+    ``datasets.LAYOUTS``), optionally ``DIR@A:B``, streams its colour frames
+    with their timestamps and ground truth; ``layout="folder"`` reads any
+    folder as plain images, ``layout=NAME`` forces a layout."""
     if spec.startswith("webcam:"):
         try:
             return OpenCVSource(int(spec.split(":", 1)[1]), live=True)
@@ -157,6 +162,11 @@ def open_source(spec: str) -> FrameSource:
         from .oak import OakSource
 
         return OakSource(device_id=spec.split(":", 1)[1] or None if ":" in spec else None)
+    from .datasets import detect_layout, open_layout, parse_range
+
+    root, a, b = parse_range(spec)
+    if layout not in (None, "folder") or (layout is None and Path(root).is_dir() and detect_layout(Path(root))):
+        return open_layout(spec, layout)
     p = Path(spec)
     if p.is_dir():
         return FolderSource(p)

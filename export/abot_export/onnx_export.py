@@ -74,13 +74,18 @@ def export_package(
     progress=None,
     map_conf: float | None = None,
     step_smooth_s: float | None = None,
+    input_fit: str = "cover",
+    metric_check: dict | None = None,
 ) -> dict:
     """Export ``model`` as a package in ``out_dir``; returns the manifest.
     ``map_conf``: the confidence threshold this model's maps should keep
     (measured by ``abot-edge heldout --recon-every``; ``run --conf`` defaults
     to it). ``step_smooth_s``: the step-length filter's time constant this
     model's ``run`` should use (measured by ``scripts/diag/step_smooth_sweep.py``;
-    ``run --step-smooth`` defaults to it)."""
+    ``run --step-smooth`` defaults to it). ``input_fit``: how the SDK fits a
+    frame to the input (``abot_edge.preprocess.FITS``; the way the model's
+    real training frames were fitted). ``metric_check``: how far the metres
+    held on real recordings (``abot_edge.package.metric_check_from``)."""
     import onnx
     from abot_edge.package import check_map_conf, check_step_smooth, sha256_file
 
@@ -90,6 +95,10 @@ def export_package(
         map_conf = check_map_conf(map_conf)  # before minutes of export, not after
     if step_smooth_s is not None:
         step_smooth_s = check_step_smooth(step_smooth_s)
+    from abot_edge.preprocess import FITS
+
+    if input_fit not in FITS:
+        raise ValueError(f"unknown {input_fit=}; one of {FITS}")
     cfg: ModelConfig = model.cfg
     out = Path(out_dir)
     tmp = out.with_name(out.name + ".partial")
@@ -162,6 +171,9 @@ def export_package(
         manifest["map_conf"] = map_conf
     if step_smooth_s is not None:
         manifest["step_smooth_s"] = step_smooth_s
+    manifest["input_fit"] = input_fit
+    if metric_check is not None:
+        manifest["metric_check"] = metric_check
     (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
     if out.exists():
         shutil.rmtree(out)

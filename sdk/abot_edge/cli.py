@@ -144,11 +144,13 @@ def run_stream(args) -> dict:
     conf = rec.package.map_conf if args.conf is None else args.conf  # the package's own threshold unless told
     vmap = None if args.pose_only else VoxelMap(voxel_size=args.voxel, conf_threshold=conf)
     traj = TrajectoryWriter(out / "trajectory_tum.txt", out / "trajectory_kitti.txt")
-    source = open_source(args.source)
+    source = open_source(args.source, layout=getattr(args, "layout", None))
     max_frames = getattr(args, "max_frames", None)
-    if hasattr(source, "gt") and max_frames is not None and hasattr(source, "n_frames"):
+    if hasattr(source, "render") and max_frames is not None:
         source.n_frames = min(source.n_frames, max_frames * args.stride)  # render only what is used
-    gt_writer = TrajectoryWriter(out / "groundtruth_tum.txt") if hasattr(source, "gt") else None
+    # the simulator and the dataset layouts with poses: ground truth beside the estimate
+    has_gt = getattr(source, "has_gt", hasattr(source, "gt"))
+    gt_writer = TrajectoryWriter(out / "groundtruth_tum.txt") if has_gt else None
     sink = None
     if getattr(args, "serial", None):
         from abot_devices.serial_link import SerialOdometrySink
@@ -178,11 +180,11 @@ def run_stream(args) -> dict:
                 except InputError as e:
                     log.warning("frame %d skipped: %s", frame.index, e)
                     continue
-                gt_T = source.gt(frame.index)["T_world_cam"] if gt_writer is not None else None
+                gt = source.gt(frame.index) if gt_writer is not None else None  # None: no pose for this frame
                 with _whole_frame():
                     traj.write(res.T_world_cam, res.timestamp)
-                    if gt_writer is not None:
-                        gt_writer.write(gt_T, res.timestamp)
+                    if gt is not None:
+                        gt_writer.write(gt["T_world_cam"], res.timestamp)
                 if sink is not None:
                     sink.put(res, None if res.conf is None else float(res.conf.mean()))
                 if rerun is not None:
@@ -374,6 +376,8 @@ def cmd_export(args) -> int:
         progress=lambda g, s: print(f"  {g}: {s:.1f}s", file=sys.stderr),
         map_conf=args.map_conf,
         step_smooth_s=args.step_smooth,
+        input_fit=args.input_fit,
+        metric_check=_metric_check(args.metric_check),
     )
     sizes = {f: (Path(args.out) / f).stat().st_size for f in manifest["files"]}
     print(
@@ -391,6 +395,18 @@ def cmd_export(args) -> int:
         )
     )
     return 0
+
+
+def _metric_check(path: str | None) -> dict | None:
+    """``export --metric-check VALIDATE.json`` -> the manifest's ``metric_check``."""
+    if path is None:
+        return None
+    from .package import metric_check_from
+
+    try:
+        return metric_check_from(json.loads(Path(path).read_text()))
+    except (OSError, ValueError) as e:
+        raise AbotEdgeError(f"--metric-check {path!r}: {e} (write one with `abot-edge validate --out FILE`)") from None
 
 
 def cmd_verify(args) -> int:
@@ -560,13 +576,56 @@ def cmd_train(args) -> int:
         interval=_interval(args.interval),
         fps=args.sim_fps,
         rng_seed=args.seed + 7919 * int(os.environ.get("RANK", 0)),
+        **_sim_extras(args),
     )
+    data = _with_real(args, data, model.cfg, tc.clip_len)
     out.mkdir(parents=True, exist_ok=True)
     (out / "run.json").write_text(json.dumps({"args": vars(args) | {"fn": None}, "init": info}, indent=1, default=str))
     probe_init = _probe_beside(args.init)
     tr = fit(model, tc, data, out, resume=resume, device=args.device, probe_init=probe_init, stop_at=args.stop_at)
     print(json.dumps({"out": str(out), "step": tr.step, "stage": args.stage}))
     return 0
+
+
+def _sim_extras(args) -> dict:
+    """The simulated clips' field of view and stopping share from ``train``'s flags."""
+    kw = {"hold": args.hold}
+    if args.fov:
+        try:
+            lo, hi = (float(v) for v in args.fov.split(","))
+        except ValueError:
+            raise AbotEdgeError(f"--fov {args.fov!r}: expected LO,HI in degrees, e.g. 45,100") from None
+        if not 10 <= lo <= hi < 170:
+            raise AbotEdgeError(f"--fov {args.fov!r}: need 10 <= LO <= HI < 170 degrees")
+        kw["fov"] = (lo, hi)
+    return kw
+
+
+def _with_real(args, sim, cfg, clip_len: int):
+    """``sim`` alone, or mixed with ``--real`` recordings and augmented (``--augment``)."""
+    if not args.real and args.augment <= 0:
+        return sim
+    from abot_export.train.real import Augment, Mixed, RealClips
+
+    aug = Augment(args.augment) if args.augment > 0 else None
+    rank = int(os.environ.get("RANK", 0))
+    real = None
+    if args.real:
+        try:
+            real = RealClips(
+                args.real,
+                cfg.img_w,
+                cfg.img_h,
+                clip_len,
+                interval=_interval(args.interval),
+                base_fps=args.sim_fps,
+                rng_seed=args.seed + 31 + rank,
+                hold=args.hold,
+                augment=aug,
+            )
+        except ValueError as e:
+            raise AbotEdgeError(f"--real: {e}") from None
+    return Mixed(sim, real, args.real_share, rng_seed=args.seed + rank, augment=aug)
 
 
 def _probe_beside(init: str | None) -> Path | None:
@@ -720,6 +779,29 @@ def cmd_heldout(args) -> int:
     return _emit(res, args.out)
 
 
+def cmd_validate(args) -> int:
+    """Real recordings with ground truth: model alone and run's pipeline against the baselines."""
+    from abot_devices.realval import markdown, validate
+
+    recs = []
+    for spec in args.recording:
+        name, _, path = spec.partition("=") if "=" in spec else ("", "", spec)
+        recs.append((name or Path(path.split("@")[0]).name + (f"@{path.split('@')[1]}" if "@" in path else ""), path))
+    done = []
+
+    def progress(row):
+        done.append(row["name"])
+        print(f"abot-edge validate: {row['name']} done ({len(done)}/{len(recs)})", file=sys.stderr)
+
+    try:
+        res = validate(args.model, recs, vo=not args.no_vo, progress=progress)
+    except ValueError as e:
+        raise AbotEdgeError(f"validate: {e}") from None
+    res["markdown"] = markdown(res)
+    print(res["markdown"], file=sys.stderr)
+    return _emit(res, args.out)
+
+
 def _sequences(spec: str) -> list[tuple[str, str]]:
     """``SCENE:TRAJECTORY[,...]`` (a trajectory may hold colons: ``street:real:kitti00@60``)."""
     from abot_devices.sim import SCENES
@@ -844,7 +926,17 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="cmd", required=True)
 
     r = sub.add_parser("run", help="stream a video / folder / webcam through a model package")
-    r.add_argument("source", help="file.mp4 | dir/ | webcam:N | rtsp://... | sim[:SCENE[:TRAJ]]")
+    r.add_argument(
+        "source",
+        help="file.mp4 | dir/ | a dataset folder (7-Scenes, TartanAir, EuRoC, KITTI, TUM RGB-D; DIR@A:B for frames "
+        "A..B-1) | webcam:N | rtsp://... | sim[:SCENE[:TRAJ]]",
+    )
+    r.add_argument(
+        "--layout",
+        default=None,
+        choices=("sevenscenes", "tartanair", "euroc", "kitti", "tum", "folder"),
+        help="read the folder in this dataset layout (default: recognised; folder: plain images)",
+    )
     r.add_argument("--model", required=True, help="model package directory")
     r.add_argument("--out", required=True, help="output directory")
     r.add_argument("--provider", default="cpu", help="cpu | cuda | tensorrt | migraphx | rocm")
@@ -913,6 +1005,19 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="the step-length filter time constant (s) this model's `run` should default to "
         "(measure it: scripts/diag/step_smooth_sweep.py; 0: off)",
+    )
+    e.add_argument(
+        "--input-fit",
+        default="cover",
+        choices=["cover", "width"],
+        help="how the SDK fits a frame to the input: cover (scale to cover, centre-crop; the way training fits real "
+        "frames) or width (resize to the width, crop or pad the height)",
+    )
+    e.add_argument(
+        "--metric-check",
+        default=None,
+        metavar="VALIDATE.json",
+        help="an `abot-edge validate --out` report: record in the manifest how far the metres held on real footage",
     )
     e.add_argument("--height", type=int, default=None)
     e.add_argument("--width", type=int, default=None)
@@ -986,6 +1091,24 @@ def build_parser() -> argparse.ArgumentParser:
         choices=["relative", "metric"],
         help="output unit: the clip's mean depth (relative) or metres (metric); default: the --init's, else relative",
     )
+    t.add_argument(
+        "--real",
+        action="append",
+        default=[],
+        metavar="DIR[@A:B]",
+        help="a recorded posed sequence in a dataset layout (7-Scenes, TartanAir, EuRoC, KITTI, TUM RGB-D) to "
+        "train on, frames A..B-1 (repeatable; keep a validation split out)",
+    )
+    t.add_argument("--real-share", type=float, default=0.5, help="with --real: the share of clips drawn from them")
+    t.add_argument(
+        "--augment",
+        type=float,
+        default=0.0,
+        help="probability of photometric sim-to-real augmentation per clip (exposure, gamma, white balance, "
+        "noise, blur, JPEG, vignetting, grey)",
+    )
+    t.add_argument("--fov", default=None, help="LO,HI: the simulated camera's horizontal field of view in degrees")
+    t.add_argument("--hold", type=float, default=0.0, help="probability that the camera stops inside a clip")
     t.add_argument("--adjacent-only", action="store_true", help="ablation: adjacent-pair pose loss only")
     t.add_argument(
         "--length-only",
@@ -1108,6 +1231,23 @@ def build_parser() -> argparse.ArgumentParser:
     lb.add_argument("--threads", type=int, default=None)
     lb.add_argument("--out", default=None, help="also write the JSON here")
     lb.set_defaults(fn=cmd_loop_bench)
+
+    va = sub.add_parser(
+        "validate",
+        help="real recordings with ground truth (dataset layouts): model alone and run's pipeline against constant "
+        "velocity and classical VO; a still camera by how far each estimate wanders",
+    )
+    va.add_argument("--model", required=True)
+    va.add_argument(
+        "--recording",
+        action="append",
+        required=True,
+        metavar="[NAME=]DIR[@A:B]",
+        help="a dataset folder with ground truth, frames A..B-1 (repeatable)",
+    )
+    va.add_argument("--no-vo", action="store_true", help="skip the classical VO baseline")
+    va.add_argument("--out", default=None, help="write the JSON report here too")
+    va.set_defaults(fn=cmd_validate)
 
     ev = sub.add_parser("eval", help="ATE / RPE of a trajectory against ground truth")
     ev.add_argument("--pred", required=True)

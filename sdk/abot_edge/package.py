@@ -123,6 +123,63 @@ class ModelPackage:
         v = self.manifest.get("step_smooth_s")
         return None if v is None else float(v)
 
+    @property
+    def input_fit(self) -> str:
+        """How a frame is fitted to the input (``preprocess.FITS``); packages
+        that do not say were trained with ``width``."""
+        return str(self.manifest.get("input_fit", "width"))
+
+    @property
+    def metric_check(self) -> dict | None:
+        """How far the metres held on real recordings at export (``export
+        --metric-check``): the Sim(3) scale per recording and ``trusted``."""
+        return self.manifest.get("metric_check")
+
+    def scale_warning(self) -> str | None:
+        """What a user must hear about the unit, or None when it is measured and held."""
+        if self.units != "metric":
+            return None
+        mc = self.metric_check
+        if mc is None:
+            return (
+                "the package says metres, but its scale was never checked on real footage "
+                "(export --metric-check): treat distances as relative until measured"
+            )
+        if not mc.get("trusted", False):
+            scales = ", ".join(f"{k} {v:.2f}" for k, v in mc.get("scales", {}).items())
+            lo, hi = mc.get("bounds", METRIC_BOUNDS)
+            return (
+                f"the metres of this model did not hold on real footage (Sim(3) scale {scales}; trusted within "
+                f"{lo}-{hi}): treat distances as relative, or scale them with a known length"
+            )
+        return None
+
+
+METRIC_BOUNDS = (0.67, 1.5)
+
+
+def metric_check_from(validation: dict, bounds: tuple[float, float] = METRIC_BOUNDS) -> dict:
+    """A manifest's ``metric_check`` from an ``abot-edge validate`` report:
+    the Sim(3) scale of ``run``'s pipeline on every moving recording with
+    ground truth (a still camera has no scale), trusted when all are within
+    ``bounds``."""
+    scales = {}
+    for r in validation.get("recordings", []):
+        if r.get("still"):
+            continue
+        s = r.get("pipeline", {}).get("scale")
+        if s is not None:
+            scales[r["name"]] = float(s)
+    if not scales:
+        raise ValueError("the validation report has no moving recording with ground truth: nothing to check")
+    lo, hi = bounds
+    return {
+        "scales": scales,
+        "bounds": [lo, hi],
+        "trusted": all(lo <= s <= hi for s in scales.values()),
+        "source": "abot-edge validate: Sim(3) scale of run's pipeline against ground truth",
+    }
+
 
 def load_package(
     model_dir: str | Path, verify_checksums: bool = True, resolution: tuple[int, int] | None = None
@@ -171,6 +228,10 @@ def load_package(
         check_map_conf(manifest.get("map_conf", DEFAULT_MAP_CONF))
         if manifest.get("step_smooth_s") is not None:
             check_step_smooth(manifest["step_smooth_s"])
+        from .preprocess import FITS
+
+        if manifest.get("input_fit", "width") not in FITS:
+            raise ValueError(f"input_fit={manifest['input_fit']!r} is not one of {FITS}")
     except ValueError as e:
         raise PackageError(f"{str(mpath)!r}: {e}") from None
     files = manifest["files"]

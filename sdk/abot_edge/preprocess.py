@@ -1,5 +1,15 @@
-"""Frame checks and conversion to the package resolution (paper: resize to the
-target width, then centre-crop or mean-colour-pad vertically)."""
+"""Frame checks and conversion to the package resolution.
+
+Two ways to fit a frame of any size to the model's ``H x W`` input
+(``FITS``; a package names its own in the manifest, ``input_fit``):
+
+- ``cover``: scale until the frame covers ``H x W`` (aspect kept), then
+  centre-crop; no padding at any aspect. Training fits its frames, depth and
+  intrinsics with the same functions (``fit_geometry``).
+- ``width``: resize to width ``W`` (aspect kept), then centre-crop or pad
+  vertically with the frame's mean colour (the paper's; packages without
+  ``input_fit`` were trained this way).
+"""
 
 from __future__ import annotations
 
@@ -9,6 +19,7 @@ import numpy as np
 from .errors import InputError
 
 COLORS = ("rgb", "bgr", "gray")
+FITS = ("cover", "width")
 
 
 def to_rgb_float(image, color: str = "rgb") -> np.ndarray:
@@ -53,9 +64,64 @@ def to_rgb_float(image, color: str = "rgb") -> np.ndarray:
     return out
 
 
-def fit_to(img: np.ndarray, H: int, W: int) -> np.ndarray:
-    """``[h, w, 3]`` float -> ``[H, W, 3]``: resize to width W keeping aspect,
-    then centre-crop or pad (with the image's mean colour) to height H."""
+def fit_geometry(h: int, w: int, H: int, W: int, fit: str = "cover") -> tuple[float, int, int, int, int]:
+    """How a ``h x w`` frame maps onto the ``H x W`` input:
+    ``(scale, new_h, new_w, x0, y0)``: resize by ``scale`` to ``new_h x new_w``,
+    then take the window at ``(x0, y0)`` (negative: pad by that much)."""
+    if fit not in FITS:
+        raise ValueError(f"unknown {fit=}; one of {FITS}")
+    if fit == "cover":
+        s = max(H / h, W / w)
+        new_h, new_w = max(H, int(round(h * s))), max(W, int(round(w * s)))
+    else:
+        s = W / w
+        new_h, new_w = max(1, int(round(h * s))), W
+    return s, new_h, new_w, (new_w - W) // 2, (new_h - H) // 2
+
+
+def fit_intrinsics(K_px: np.ndarray, h: int, w: int, H: int, W: int, fit: str = "cover") -> np.ndarray:
+    """The intrinsics ``[3, 3]`` of a ``h x w`` camera after ``fit_to`` (pixel
+    centres at +0.5, so a resize scales the principal point exactly)."""
+    _, new_h, new_w, x0, y0 = fit_geometry(h, w, H, W, fit)
+    sx, sy = new_w / w, new_h / h
+    K = np.array(K_px, dtype=np.float64, copy=True)
+    K[0, 0], K[0, 2] = K[0, 0] * sx, K[0, 2] * sx - x0
+    K[1, 1], K[1, 2] = K[1, 1] * sy, K[1, 2] * sy - y0
+    return K
+
+
+def fit_depth(depth: np.ndarray, H: int, W: int, fit: str = "cover") -> np.ndarray:
+    """A depth map ``[h, w]`` fitted like its frame (nearest: no depth is
+    invented across edges; padding is 0 = invalid)."""
+    h, w = depth.shape[:2]
+    _, new_h, new_w, x0, y0 = fit_geometry(h, w, H, W, fit)
+    d = cv2.resize(depth.astype(np.float32), (new_w, new_h), interpolation=cv2.INTER_NEAREST)
+    return _window(d, H, W, x0, y0, 0.0)
+
+
+def _window(img: np.ndarray, H: int, W: int, x0: int, y0: int, fill) -> np.ndarray:
+    if x0 >= 0 and y0 >= 0:
+        return np.ascontiguousarray(img[y0 : y0 + H, x0 : x0 + W])
+    out = np.empty((H, W, *img.shape[2:]), img.dtype)
+    out[:] = fill
+    ys, xs = max(0, y0), max(0, x0)
+    oy, ox = max(0, -y0), max(0, -x0)
+    hh, ww = min(H - oy, img.shape[0] - ys), min(W - ox, img.shape[1] - xs)
+    out[oy : oy + hh, ox : ox + ww] = img[ys : ys + hh, xs : xs + ww]
+    return out
+
+
+def fit_to(img: np.ndarray, H: int, W: int, fit: str = "width") -> np.ndarray:
+    """``[h, w, 3]`` -> ``[H, W, 3]`` float32 the way ``fit`` says (``FITS``)."""
+    if fit == "cover":
+        h, w = img.shape[:2]
+        _, new_h, new_w, x0, y0 = fit_geometry(h, w, H, W, fit)
+        if (new_h, new_w) != (h, w):
+            interp = cv2.INTER_AREA if new_w < w else cv2.INTER_LINEAR
+            img = cv2.resize(img, (new_w, new_h), interpolation=interp)
+        return _window(img, H, W, x0, y0, 0).astype(np.float32, copy=False)
+    if fit != "width":
+        raise ValueError(f"unknown {fit=}; one of {FITS}")
     h, w = img.shape[:2]
     new_h = max(1, int(round(h * W / w)))
     if (h, w) != (new_h, W):

@@ -341,7 +341,7 @@ class StreamingReconstructor:
         """Validate and convert a frame to the model input ``[H, W, 3]``
         float32 (raises ``InputError``; never touches the stream state)."""
         rgb = to_rgb_float(image, self.color)
-        return fit_to(rgb, self.H, self.W)
+        return fit_to(rgb, self.H, self.W, self.package.input_fit)
 
     def step(self, image, timestamp: float | None = None, dense: bool | None = None) -> FrameResult:
         """Process one frame. Bad input raises ``InputError`` and leaves the
@@ -477,9 +477,11 @@ class StreamingReconstructor:
         before the parallax check's factor (a stop is the check's to show)
         and the interval from the timestamps; the direction stays."""
         length = float(np.linalg.norm(T[:3, 3]))
-        shrink = float(track_info.get("length_scale", 1.0)) if track_info else 1.0
+        info = track_info or {}
+        shrink = float(info.get("length_scale", 1.0))
+        before = float(info.get("step_before_check_m", length))  # a zero factor leaves no length to divide
         dt = timestamp - self._last_ts if timestamp is not None and self._last_ts is not None else None
-        smooth = self.step_filter.update(length / shrink, dt)
+        smooth = self.step_filter.update(before, dt)
         if length > 0:
             T = T.copy()
             T[:3, 3] *= smooth * shrink / length

@@ -77,15 +77,35 @@ def sample_clip(
     return idx
 
 
+def apply_hold(idx: list[int], rng: np.random.Generator, p: float) -> list[int]:
+    """With probability ``p`` the camera stops inside the clip: a run of
+    2..len/2 frames repeats one frame (a still camera must give zero steps)."""
+    if p <= 0 or rng.random() >= p or len(idx) < 4:
+        return idx
+    n = int(rng.integers(2, len(idx) // 2 + 1))
+    k = int(rng.integers(1, len(idx) - n + 1))
+    return idx[:k] + [idx[k - 1]] * n + idx[k : len(idx) - n]
+
+
 class SimSequence:
     """A simulated-camera sequence as a ``PosedSequence`` (frames rendered on demand)."""
 
     def __init__(
-        self, scene: str, trajectory: str | None, n_frames: int, width: int, height: int, seed: int, fps: float = 15.0
+        self,
+        scene: str,
+        trajectory: str | None,
+        n_frames: int,
+        width: int,
+        height: int,
+        seed: int,
+        fps: float = 15.0,
+        fov_deg: float = 70.0,
     ):
         from abot_devices.sim import SimCamera
 
-        self.cam = SimCamera(scene, trajectory, n_frames=n_frames, fps=fps, width=width, height=height, seed=seed)
+        self.cam = SimCamera(
+            scene, trajectory, n_frames=n_frames, fps=fps, width=width, height=height, seed=seed, fov_deg=fov_deg
+        )
 
     def __len__(self) -> int:
         return self.cam.n_frames
@@ -160,6 +180,8 @@ class SimClips:
         rng_seed: int = 0,
         reuse: int = 20,
         fps: float = 15.0,
+        fov: tuple[float, float] | None = None,
+        hold: float = 0.0,
     ):
         self.W, self.H, self.clip_len = width, height, clip_len
         self.seed_base, self.seqs_live, self.frames_per_seq, self.interval = (
@@ -171,6 +193,8 @@ class SimClips:
         self.mix, self.reuse = mix, reuse
         # frame rate of the simulated camera: a higher rate gives smaller motions per frame (a curriculum)
         self.fps = fps
+        # horizontal field of view drawn per sequence (from its seed: a resumed run renders the same)
+        self.fov, self.hold = fov, hold
         self.rng = np.random.default_rng(rng_seed)
         self.k = 0
         self.live: list[list] = []
@@ -178,7 +202,9 @@ class SimClips:
     def _new_seq(self, k: int | None = None) -> list:
         k = self.k if k is None else k
         scene, traj = self.mix[k % len(self.mix)]
-        seq = SimSequence(scene, traj, self.frames_per_seq, self.W, self.H, self.seed_base + k, fps=self.fps)
+        seed = self.seed_base + k
+        fov = 70.0 if self.fov is None else float(np.random.default_rng(seed + 7).uniform(*self.fov))
+        seq = SimSequence(scene, traj, self.frames_per_seq, self.W, self.H, seed, fps=self.fps, fov_deg=fov)
         if k == self.k:
             self.k += 1
         return [seq, 0, k]
@@ -206,7 +232,7 @@ class SimClips:
             seq, used, _ = self.live[slot]
         self.live[slot][1] = used + 1
         mode = str(self.rng.choice(["adaptive", "foldback"]))
-        idx = sample_clip(len(seq), self.clip_len, mode, self.interval, self.rng)
+        idx = apply_hold(sample_clip(len(seq), self.clip_len, mode, self.interval, self.rng), self.rng, self.hold)
         return collate([seq.frame(i) for i in idx])
 
 
