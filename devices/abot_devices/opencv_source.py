@@ -136,7 +136,7 @@ class OpenCVSource(FrameSource):
             index += 1
 
 
-def open_source(spec: str, layout: str | None = None) -> FrameSource:
+def open_source(spec: str, layout: str | None = None, topic: str | None = None) -> FrameSource:
     """``file.mp4`` | ``dir/`` | ``webcam:N`` | ``rtsp://...`` | ``http(s)://...`` |
     ``sim[:SCENE[:TRAJ]][?frames=N,seed=S,fps=F]``.
 
@@ -162,7 +162,13 @@ def open_source(spec: str, layout: str | None = None) -> FrameSource:
         from .oak import OakSource
 
         return OakSource(device_id=spec.split(":", 1)[1] or None if ":" in spec else None)
+    from .bag import BagSource, is_bag
     from .datasets import detect_layout, open_layout, parse_range
+
+    if is_bag(Path(spec)):
+        return BagSource(spec, topic)
+    if topic is not None:
+        raise SourceError(f"--topic {topic!r} is for ROS bags and MCAP files; {spec!r} is not one")
 
     root, a, b = parse_range(spec)
     if layout not in (None, "folder") or (layout is None and Path(root).is_dir() and detect_layout(Path(root))):

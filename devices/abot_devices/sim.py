@@ -404,6 +404,7 @@ def make_trajectory(kind: str, n: int, fps: float, seed: int, scene_name: str, s
     raise ValueError(f"unknown trajectory {kind=}; one of {', '.join(TRAJECTORIES)}, real:NAME")
 
 
+TRAJECTORY_DIR = Path(__file__).resolve().parent / "data" / "trajectories"
 REAL = {
     "kitti00": ("KITTI_00_gt.txt", "kitti"),
     "fr2_desk": ("fr2_desk_groundtruth.txt", "tum"),
@@ -434,10 +435,11 @@ def real_trajectory(
 
     if name not in REAL:
         raise ValueError(f"unknown real trajectory {name=}; one of {sorted(REAL)}")
-    root = shared or Path(__file__).resolve().parents[2].parent / "shared"
-    path = root / "data" / "trajectories" / REAL[name][0]
+    # shipped with the package (data/trajectories, with their licences); ``shared``: another data root
+    folder = Path(shared) / "data" / "trajectories" if shared else TRAJECTORY_DIR
+    path = folder / REAL[name][0]
     if not path.is_file():
-        raise SourceError(f"{str(path)!r} missing: real trajectories come from shared/data/trajectories")
+        raise SourceError(f"{str(path)!r} missing: the recorded trajectories ship in {TRAJECTORY_DIR}")
     fmt = REAL[name][1]
     ts, T = read_trajectory(path, fmt)
     span = ts[-1] - ts[0]

@@ -144,7 +144,7 @@ def run_stream(args) -> dict:
     conf = rec.package.map_conf if args.conf is None else args.conf  # the package's own threshold unless told
     vmap = None if args.pose_only else VoxelMap(voxel_size=args.voxel, conf_threshold=conf)
     traj = TrajectoryWriter(out / "trajectory_tum.txt", out / "trajectory_kitti.txt")
-    source = open_source(args.source, layout=getattr(args, "layout", None))
+    source = open_source(args.source, layout=getattr(args, "layout", None), topic=getattr(args, "topic", None))
     max_frames = getattr(args, "max_frames", None)
     if hasattr(source, "render") and max_frames is not None:
         source.n_frames = min(source.n_frames, max_frames * args.stride)  # render only what is used
@@ -247,6 +247,10 @@ def run_stream(args) -> dict:
         }
         if gt_writer is not None and gt_writer.n >= 3:
             summary["eval"] = _eval_against_gt(out)
+        summary["metric_check"] = rec.package.metric_check
+        summary["scale_warning"] = rec.package.scale_warning()
+        if summary["scale_warning"]:
+            print(f"abot-edge: warning: {summary['scale_warning']}", file=sys.stderr)
         cf = summary["map_confident_fraction"]
         if cf is not None and cf < MAP_FEW_CONFIDENT:
             # e.g. the simulator-trained default on real footage: an empty map says nothing by itself
@@ -328,6 +332,14 @@ def _eval_against_gt(out: Path) -> dict:
 
 
 def cmd_run(args) -> int:
+    if args.list_topics:
+        from abot_devices.bag import list_topics
+
+        for t in list_topics(args.source):
+            print(f"{t['topic']}\t{t['msgtype']}\t{t['messages']}")
+        return 0
+    if args.model is None or args.out is None:
+        raise AbotEdgeError("run needs --model DIR and --out DIR")
     summary = run_stream(args)
     print(json.dumps(summary, indent=2))
     return 0 if summary["status"] == "completed" else 1
@@ -929,7 +941,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument(
         "source",
         help="file.mp4 | dir/ | a dataset folder (7-Scenes, TartanAir, EuRoC, KITTI, TUM RGB-D; DIR@A:B for frames "
-        "A..B-1) | webcam:N | rtsp://... | sim[:SCENE[:TRAJ]]",
+        "A..B-1) | a ROS bag / MCAP file / ROS 2 bag folder (--topic) | webcam:N | rtsp://... | sim[:SCENE[:TRAJ]]",
     )
     r.add_argument(
         "--layout",
@@ -937,8 +949,10 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("sevenscenes", "tartanair", "euroc", "kitti", "tum", "folder"),
         help="read the folder in this dataset layout (default: recognised; folder: plain images)",
     )
-    r.add_argument("--model", required=True, help="model package directory")
-    r.add_argument("--out", required=True, help="output directory")
+    r.add_argument("--topic", default=None, help="a bag's image topic (default: its only one)")
+    r.add_argument("--list-topics", action="store_true", help="list a bag's topics and exit")
+    r.add_argument("--model", default=None, help="model package directory (required but with --list-topics)")
+    r.add_argument("--out", default=None, help="output directory (required but with --list-topics)")
     r.add_argument("--provider", default="cpu", help="cpu | cuda | tensorrt | migraphx | rocm")
     r.add_argument("--fallback-cpu", action="store_true", help="use CPU when the provider is missing")
     r.add_argument("--pose-only", action="store_true")

@@ -136,3 +136,11 @@ def test_port_disappears_and_comes_back(tmp_path, rng):
     sink.close(timeout=1)
     assert sink.stats["reconnects"] >= 1
     assert got and got[-1].t_ns == int(round(_result(4, rng).timestamp * 1e9))
+
+
+def test_crc_is_the_documented_ccitt_false():
+    """CRC-16/CCITT-FALSE's standard check value: a robot-side decoder written
+    from the documented protocol computes this, so ours must too."""
+    from abot_devices.serial_link import crc16
+
+    assert crc16(b"123456789") == 0x29B1

@@ -84,29 +84,35 @@ def test_loop_scene_revisits_and_street_does_not():
     assert far.min() > 5.0
 
 
-def test_real_trajectories_when_available(shared_dir):
-    if not (shared_dir / "data" / "trajectories").is_dir():
-        pytest.skip("shared trajectories not available")
+def test_real_trajectories_ship_with_the_package(shared_dir):
+    """The recorded trajectories are read from the package's own data (a
+    user's clone has no ../shared); where ../shared is there, they are the
+    same files."""
+    from abot_devices.sim import REAL, TRAJECTORY_DIR
+
+    assert (TRAJECTORY_DIR / "LICENSE.md").is_file()
+    for name, _ in REAL.values():
+        theirs = shared_dir / "data" / "trajectories" / name
+        if theirs.is_file():
+            assert (TRAJECTORY_DIR / name).read_bytes() == theirs.read_bytes()
     for traj in ("real:kitti00", "real:fr2_desk", "real:euroc_v102"):
-        cam = SimCamera("room" if "kitti" not in traj else "street", traj, n_frames=150, shared=shared_dir)
+        cam = SimCamera("room" if "kitti" not in traj else "street", traj, n_frames=150)
         R = cam.poses[:, :3, :3]
         assert np.abs(R @ R.transpose(0, 2, 1) - np.eye(3)).max() < 1e-6
         assert np.linalg.norm(np.diff(cam.poses[:, :3, 3], axis=0), axis=1).sum() > 0.05, traj
     # KITTI's poses are 10 Hz: at 15 fps the camera must still move every frame
     # (nearest-sample lookup gave every third step zero length)
-    kitti = SimCamera("street", "real:kitti00@100", n_frames=60, shared=shared_dir).poses[:, :3, 3]
+    kitti = SimCamera("street", "real:kitti00@100", n_frames=60).poses[:, :3, 3]
     step = np.linalg.norm(np.diff(kitti, axis=0), axis=1)
     assert step.min() > 0.5 * np.median(step) and step.max() < 1.5 * np.median(step)
 
 
-def test_real_trajectory_stretches_and_the_held_out_one_stays_out(shared_dir):
-    if not (shared_dir / "data" / "trajectories").is_dir():
-        pytest.skip("shared trajectories not available")
+def test_real_trajectory_stretches_and_the_held_out_one_stays_out():
     from abot_devices.heldout import HELDOUT
     from abot_export.train.data import MIXES
 
     def pos(traj, seed):
-        return SimCamera("room", traj, n_frames=30, seed=seed, shared=shared_dir).poses[:, :3, 3]
+        return SimCamera("room", traj, n_frames=30, seed=seed).poses[:, :3, 3]
 
     whole = pos("real:fr1_xyz", 1)
     assert np.array_equal(whole, pos("real:fr1_xyz@0", 2))  # no offset: the recording's start

@@ -174,22 +174,24 @@ def test_export_large_random_init(tmp_path):
 
 def test_shipped_default_model_verifies_against_its_checkpoint():
     """The shipped package names its checkpoint by sha256 (manifest ``source``);
-    that checkpoint is committed under runs/*/final/, and the graphs match it."""
+    that checkpoint ships beside it (``models/default.safetensors``), its
+    config is the manifest's, and the graphs match it."""
     from pathlib import Path
 
     from abot_edge.package import sha256_file
+    from abot_export.checkpoint import load_checkpoint
 
     root = Path(__file__).resolve().parents[2]
     pkg = root / "models" / "default"
+    ckpt = root / "models" / "default.safetensors"
     if not (pkg / "manifest.json").is_file():
         pytest.skip("no default model shipped")
-    want = json.loads((pkg / "manifest.json").read_text())["source"]["sha256"]
-    found = [p for p in sorted(root.glob("runs/*/final/ema.safetensors")) if sha256_file(p) == want]
-    assert found, f"the checkpoint of models/default (sha256 {want[:12]}...) is not committed under runs/*/final/"
-    ckpt = found[0]
+    m = json.loads((pkg / "manifest.json").read_text())
+    assert ckpt.is_file(), "the default package's checkpoint must ship beside it (models/default.safetensors)"
+    assert sha256_file(ckpt) == m["source"]["sha256"]
+    model, _ = load_checkpoint(ckpt)
+    assert model.cfg.to_dict() == m["config"]
     report = verify_package(pkg, frames=14, checkpoint=str(ckpt))
     assert report["ok"], report
-    m = json.loads((pkg / "manifest.json").read_text())
-    # session 12's default: the refiner also corrects the step's length
-    assert m["config"]["name"] == "edge-scale" and m["config"]["refiner_scale"]
-    assert "ds" in m["graphs"]["refiner"]["outputs"] and report["max_abs_error"]["ds"] <= m["tolerance"]["dw"]
+    if m["config"].get("refiner_scale"):
+        assert "ds" in m["graphs"]["refiner"]["outputs"] and report["max_abs_error"]["ds"] <= m["tolerance"]["dw"]

@@ -451,3 +451,115 @@ def test_train_cli_grows_a_scale_refiner_and_trains_it_alone(tmp_path, monkeypat
     assert ("street", "drive-varied") in seen["data"].mix and ("street", "drive") in seen["data"].mix
     assert main([*base, "--stage", "I", "--refiner-only"]) == 2
     assert "refiner_only" in capsys.readouterr().err
+
+
+def _sevenscenes_folder(root, n=14):
+    """A 7-Scenes folder (colour, depth in mm, poses) rendered at 4:3, 320x240."""
+    import cv2
+    from abot_devices.sim import SimCamera
+
+    cam = SimCamera("room", "handheld", n_frames=n, width=80, height=60, seed=5, fps=30.0)
+    root.mkdir(parents=True)
+    np.savetxt(root / "camera-intrinsics.txt", cam.K)
+    for i in range(n):
+        f = cam.frame_with_gt(i)
+        cv2.imwrite(str(root / f"frame-{i:06d}.color.png"), cv2.cvtColor(f["image"], cv2.COLOR_RGB2BGR))
+        cv2.imwrite(str(root / f"frame-{i:06d}.depth.png"), np.round(f["depth"] * 1000).astype(np.uint16))
+        np.savetxt(root / f"frame-{i:06d}.pose.txt", f["T_world_cam"])
+    return root, cam
+
+
+def test_real_clips_fit_frames_depth_and_intrinsics_as_the_sdk_does(tmp_path):
+    """A 4:3 recording fitted to a 56x32 input (cover: scale, centre-crop):
+    the image equals the SDK's fit of the same frame, and the fitted depth
+    and intrinsics still lift pixels onto the same 3-D points."""
+    from abot_edge.preprocess import fit_to
+    from abot_export.train.real import RealClips
+
+    root, cam = _sevenscenes_folder(tmp_path / "s")
+    rc = RealClips([f"{root}@0:12"], 56, 32, clip_len=4, interval=(1, 1), base_fps=30.0, rng_seed=1)
+    clip = rc.next_clip()
+    assert clip["images"].shape == (1, 4, 3, 32, 56) and clip["depth"].shape == (1, 4, 32, 56)
+    f = rc.seqs[0].frame(0)
+    sdk = fit_to(f["image"].astype(np.float32) / 255.0, 32, 56, "cover")
+    np.testing.assert_allclose(rc._frame(0, 0)["image"] / 255.0, sdk, atol=1 / 255)
+    # the fitted (K, depth) pair and the original one place the centre pixel's point alike
+    fr = rc._frame(0, 0)
+    K, d = fr["K"], fr["depth"]
+    u, v = 28, 16
+    X = np.linalg.inv(K) @ [u + 0.5, v + 0.5, 1.0] * d[v, u]
+    p = cam.K @ (X / X[2])
+    d0 = f["depth"][int(p[1]), int(p[0])]
+    assert abs(X[2] - d0) < 0.05 * d0
+    # poses are the recording's own
+    T = rc.seqs[0].poses
+    assert any(np.allclose(clip["T_world_cam"][0, 0].numpy(), T[i]) for i in range(12))
+
+
+def test_mixed_stream_draws_its_share_and_resumes_exactly(tmp_path):
+    from abot_export.train.real import Augment, Mixed, RealClips
+
+    root, _ = _sevenscenes_folder(tmp_path / "s")
+
+    def make():
+        sim = SimClips(56, 32, 3, seed_base=80, seqs_live=1, frames_per_seq=10, fov=(50, 90), hold=0.5)
+        real = RealClips([str(root)], 56, 32, 3, rng_seed=2, hold=0.5, augment=Augment(1.0))
+        return Mixed(sim, real, 0.5, rng_seed=3, augment=Augment(1.0))
+
+    data = make()
+    [data.next_clip() for _ in range(6)]
+    assert data.counts["real"] > 0 and data.counts["sim"] > 0
+    st = json.loads(json.dumps(data.state()))  # what a checkpoint's state.json holds
+    want = [data.next_clip()["images"] for _ in range(4)]
+    again = make()
+    again.load_state(st)
+    got = [again.next_clip()["images"] for _ in range(4)]
+    assert all(torch.equal(a, w) for a, w in zip(got, want, strict=True))
+
+
+def test_augment_changes_a_clip_consistently_and_hold_repeats_frames(rng):
+    from abot_export.train.data import apply_hold
+    from abot_export.train.real import Augment
+
+    frames = [np.full((16, 24, 3), 100 + 10 * k, np.uint8) for k in range(3)]
+    out = Augment(1.0)(frames, np.random.default_rng(4))
+    assert all(o.shape == f.shape and o.dtype == np.uint8 for o, f in zip(out, frames, strict=True))
+    assert any(not np.array_equal(o, f) for o, f in zip(out, frames, strict=True))
+    assert Augment(0.0)(frames, rng) is frames
+    held = apply_hold(list(range(10)), np.random.default_rng(0), 1.0)
+    assert len(held) == 10 and held != list(range(10))
+    assert held == sorted(held) and len(set(held)) < 10  # a stop: a frame repeats, time never runs back
+    assert apply_hold(list(range(10)), rng, 0.0) == list(range(10))
+
+
+def test_sim_field_of_view_is_drawn_per_sequence_from_its_seed():
+    a = SimClips(56, 32, 3, seed_base=90, seqs_live=2, frames_per_seq=8, fov=(45, 100))
+    b = SimClips(56, 32, 3, seed_base=90, seqs_live=2, frames_per_seq=8, fov=(45, 100))
+    a.next_clip(), b.next_clip()
+    fa = [s.cam.K[0, 0] for s, _, _ in a.live]
+    assert fa == [s.cam.K[0, 0] for s, _, _ in b.live] and fa[0] != fa[1]
+    hfov = [2 * np.degrees(np.arctan(28 / f)) for f in fa]
+    assert all(45 <= h <= 100 for h in hfov)
+
+
+def test_train_cli_mixes_real_recordings(tmp_path, monkeypatch, capsys):
+    import abot_export.train.trainer as trainer
+    from abot_edge.cli import main
+    from abot_export.checkpoint import save_checkpoint
+    from abot_export.train.real import Mixed
+
+    root, _ = _sevenscenes_folder(tmp_path / "s")
+    save_checkpoint(build_model(CFG, seed=0), tmp_path / "m.safetensors")
+    seen = {}
+    monkeypatch.setattr(
+        trainer, "fit", lambda model, tc, data, out, **kw: seen.update(data=data) or type("T", (), {"step": 0})()
+    )
+    base = ["train", "--init", str(tmp_path / "m.safetensors"), "--steps", "2", "--out", str(tmp_path / "r")]
+    assert main([*base, "--real", f"{root}@0:10", "--real-share", "0.3", "--augment", "0.5", "--fov", "50,90"]) == 0
+    d = seen["data"]
+    assert isinstance(d, Mixed) and d.share == 0.3 and d.sim.fov == (50.0, 90.0)
+    assert len(d.real.seqs[0]) == 10
+    assert main([*base, "--fov", "90,50"]) == 2
+    assert main([*base, "--real", str(tmp_path / "nothing")]) == 2
+    err = capsys.readouterr().err
+    assert "--fov" in err and "not a folder" in err

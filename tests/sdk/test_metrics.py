@@ -95,3 +95,13 @@ def test_matches_evo(shared_dir, pred, gt):
     for d in (1, 10):
         assert rel(ours["rpe"][str(d)]["trans"]["rmse"], out["t", d]) < 1e-6
         assert rel(ours["rpe"][str(d)]["rot_deg"]["rmse"], out["r", d]) < 1e-6
+
+
+def test_umeyama_never_returns_a_reflection(rng):
+    """Points whose best orthogonal fit is a mirror: the rotation stays proper
+    (det +1), which the reflection branch guarantees."""
+    src = rng.normal(size=(50, 3))
+    dst = src * np.array([1.0, 1.0, -1.0])  # mirrored through z = 0
+    R, _, s = umeyama(src, dst)
+    assert np.isclose(np.linalg.det(R), 1.0)
+    assert s > 0
