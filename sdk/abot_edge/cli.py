@@ -162,6 +162,16 @@ def run_stream(args) -> dict:
         from .rerun_sink import RerunRecorder
 
         rerun = RerunRecorder(args.rerun)
+    fox = None
+    if getattr(args, "mcap", None) or getattr(args, "live", None):
+        from .foxglove_sink import FoxgloveSink
+
+        fox = FoxgloveSink(args.mcap, args.live, conf_threshold=conf)
+        if fox.port is not None:
+            from .foxglove_sink import parse_host_port
+
+            host = parse_host_port(args.live)[0]
+            print(f"abot-edge: live view on ws://{host}:{fox.port} (Foxglove: Open connection)", file=sys.stderr)
     status, error = "completed", None
     t0 = time.perf_counter()
     progress = _Progress(args.max_frames, "abot-edge run")
@@ -189,6 +199,8 @@ def run_stream(args) -> dict:
                     sink.put(res, None if res.conf is None else float(res.conf.mean()))
                 if rerun is not None:
                     rerun.log(res)
+                if fox is not None:
+                    fox.log(res)
                 if vmap is not None and res.points_world is not None:
                     vmap.insert(res.points_world, res.conf, res.image)
                 if args.npz:
@@ -211,6 +223,8 @@ def run_stream(args) -> dict:
             sink.close()
         if rerun is not None:
             rerun.close()
+        if fox is not None:
+            fox.close()
         elapsed = time.perf_counter() - t0
         if lc is not None:
             # a finished stream waits for the last verifications; an interrupted one does not
@@ -241,6 +255,7 @@ def run_stream(args) -> dict:
             "map_confident_fraction": vmap.confident_fraction() if vmap is not None else None,
             "map_conf": conf if vmap is not None else None,
             "serial": sink.stats if sink is not None else None,
+            "foxglove": fox.stats if fox is not None else None,
             "outputs": sorted(p.name for p in out.iterdir()),
             "final_position": np.asarray(rec.chain.T_world_cur[:3, 3]).tolist(),
             "loop_closure": lc.summary() if lc is not None else None,
@@ -948,6 +963,17 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         choices=("sevenscenes", "tartanair", "euroc", "kitti", "tum", "folder"),
         help="read the folder in this dataset layout (default: recognised; folder: plain images)",
+    )
+    r.add_argument(
+        "--mcap", default=None, help="also write an MCAP file for Foxglove (pose, /tf, image, confident points)"
+    )
+    r.add_argument(
+        "--live",
+        nargs="?",
+        const="127.0.0.1:8765",
+        default=None,
+        metavar="[HOST:]PORT",
+        help="serve the same channels live over the Foxglove WebSocket protocol (default 127.0.0.1:8765)",
     )
     r.add_argument("--topic", default=None, help="a bag's image topic (default: its only one)")
     r.add_argument("--list-topics", action="store_true", help="list a bag's topics and exit")
