@@ -454,7 +454,20 @@ def cmd_model_info(args) -> int:
     return 0
 
 
-DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "models" / "default"
+def default_model() -> Path:
+    """Where the bundled default package is: ``$ABOT_EDGE_MODEL``, the source
+    tree's ``models/default`` (a clone or an editable install), or the copy a
+    wheel installs under ``<prefix>/share/abot-edge/models/default``."""
+    env = os.environ.get("ABOT_EDGE_MODEL")
+    cands = [Path(env)] if env else []
+    cands += [
+        Path(__file__).resolve().parents[2] / "models" / "default",
+        Path(sys.prefix) / "share" / "abot-edge" / "models" / "default",
+    ]
+    return next((c for c in cands if (c / "manifest.json").is_file()), cands[0])
+
+
+DEFAULT_MODEL = default_model()
 
 
 def cmd_demo(args) -> int:
@@ -485,6 +498,8 @@ def cmd_demo(args) -> int:
                     out=str(model_dir),
                     map_conf=None,
                     step_smooth=None,
+                    input_fit="cover",
+                    metric_check=None,
                 )
             )
         print("[demo] verifying the ONNX package against the PyTorch reference", file=sys.stderr)
@@ -542,7 +557,7 @@ def cmd_train(args) -> int:
     if args.init and args.init_pi3:
         raise AbotEdgeError("pass at most one of --init CKPT and --init-pi3 FILE")
     if not (args.data == "sim" or args.data.startswith("sim:")):
-        raise AbotEdgeError(f"--data {args.data!r}: this version trains on the simulated camera: sim[:SEED_BASE]")
+        raise AbotEdgeError(f"--data {args.data!r}: the simulated clips are sim[:SEED_BASE]; real recordings go in --real DIR")
     seed_base = int(args.data.split(":", 1)[1]) if ":" in args.data else 0
     out = Path(args.out)
     resume = (out / "last" / "state.json").is_file()
@@ -644,7 +659,8 @@ def _with_real(args, sim, cfg, clip_len: int):
                 cfg.img_w,
                 cfg.img_h,
                 clip_len,
-                interval=_interval(args.interval),
+                interval=_interval(args.real_interval or args.interval),
+                own_interval=args.real_interval is not None,
                 base_fps=args.sim_fps,
                 rng_seed=args.seed + 31 + rank,
                 hold=args.hold,
@@ -1075,7 +1091,7 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--config", default="tiny")
     m.set_defaults(fn=cmd_model_info)
 
-    t = sub.add_parser("train", help="train on the simulated camera (needs the export extra)")
+    t = sub.add_parser("train", help="train on the simulated camera and real recordings (needs the export extra)")
     t.add_argument("--config", default="edge")
     t.add_argument("--data", default="sim", help="sim[:SEED_BASE]")
     t.add_argument(
@@ -1140,6 +1156,12 @@ def build_parser() -> argparse.ArgumentParser:
         "train on, frames A..B-1 (repeatable; keep a validation split out)",
     )
     t.add_argument("--real-share", type=float, default=0.5, help="with --real: the share of clips drawn from them")
+    t.add_argument(
+        "--real-interval",
+        default=None,
+        help="A,B: strides in each recording's own frames (default: --interval scaled by the recording's rate "
+        "over --sim-fps)",
+    )
     t.add_argument(
         "--augment",
         type=float,

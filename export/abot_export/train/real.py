@@ -83,6 +83,7 @@ class RealClips:
         rng_seed: int = 0,
         hold: float = 0.0,
         augment: Augment | None = None,
+        own_interval: bool = False,
     ):
         from abot_devices.datasets import open_layout
 
@@ -93,8 +94,9 @@ class RealClips:
         for s, seq in zip(specs, self.seqs, strict=True):
             if seq.poses is None:
                 raise ValueError(f"{s!r}: the {seq.layout} recording has no ground-truth poses to train on")
-        # a 30 Hz recording steps twice per simulated 15 Hz frame interval
-        self.mult = [max(1, int(round(seq.fps / base_fps))) for seq in self.seqs]
+        # a 30 Hz recording steps twice per simulated 15 Hz frame interval; ``own_interval``:
+        # strides in each recording's own frames (e.g. 1,4: a 30 Hz camera's own steps too)
+        self.mult = [1 if own_interval else max(1, int(round(seq.fps / base_fps))) for seq in self.seqs]
         self.interval, self.hold, self.augment = interval, hold, augment
         self.rng = np.random.default_rng(rng_seed)
         self._cache: list[dict[int, dict]] = [{} for _ in self.seqs]
