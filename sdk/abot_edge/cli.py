@@ -557,7 +557,9 @@ def cmd_train(args) -> int:
     if args.init and args.init_pi3:
         raise AbotEdgeError("pass at most one of --init CKPT and --init-pi3 FILE")
     if not (args.data == "sim" or args.data.startswith("sim:")):
-        raise AbotEdgeError(f"--data {args.data!r}: the simulated clips are sim[:SEED_BASE]; real recordings go in --real DIR")
+        raise AbotEdgeError(
+            f"--data {args.data!r}: the simulated clips are sim[:SEED_BASE]; real recordings go in --real DIR"
+        )
     seed_base = int(args.data.split(":", 1)[1]) if ":" in args.data else 0
     out = Path(args.out)
     resume = (out / "last" / "state.json").is_file()
