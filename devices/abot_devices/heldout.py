@@ -72,7 +72,7 @@ def step_response(pred: np.ndarray, true: np.ndarray) -> dict:
     1 = follows the speed, 0 = a constant step, a learned speed prior); None
     where the true speed does not change (a constant-speed drive: nothing to
     follow). Also the median predicted step while the camera stands still and
-    while it moves (``scripts/diag/step_speed.py`` prints them)."""
+    while it moves."""
     pred, true = np.asarray(pred, np.float64), np.asarray(true, np.float64)
     moving = true > STILL_M
     varies = true.std() > 0.05 * max(float(true.mean()), 1e-12)

@@ -81,7 +81,7 @@ def export_package(
     ``map_conf``: the confidence threshold this model's maps should keep
     (measured by ``abot-edge heldout --recon-every``; ``run --conf`` defaults
     to it). ``step_smooth_s``: the step-length filter's time constant this
-    model's ``run`` should use (measured by ``scripts/diag/step_smooth_sweep.py``;
+    model's ``run`` should use (measured on validation sequences;
     ``run --step-smooth`` defaults to it). ``input_fit``: how the SDK fits a
     frame to the input (``abot_edge.preprocess.FITS``; the way the model's
     real training frames were fitted). ``metric_check``: how far the metres

@@ -1062,7 +1062,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=None,
         help="the step-length filter time constant (s) this model's `run` should default to "
-        "(measure it: scripts/diag/step_smooth_sweep.py; 0: off)",
+        "(measure it on validation sequences with heldout --seed-base 500 --step-smooth S; 0: off)",
     )
     e.add_argument(
         "--input-fit",

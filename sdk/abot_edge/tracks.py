@@ -11,7 +11,7 @@ term, not a fact: its 2x2 pixel covariance is
 pure rotation), fixed at the model's pose for the whole solve (re-evaluated
 at each iterate, a larger translation widens every covariance and looks
 cheaper: the solve ran away by degrees). ``depth_rel`` 8, chosen on
-validation sequences (``scripts/diag/tracks_tune.py``): at 1 the street depth's structured error leaked
+validation sequences (docs/training_log.md): at 1 the street depth's structured error leaked
 into a steady yaw drift (0.06 deg/frame); from 4 up the rotation comes out
 of the epipolar geometry and the depth only breaks ties.
 
