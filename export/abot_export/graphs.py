@@ -55,9 +55,10 @@ def graph_specs(cfg: ModelConfig) -> dict[str, dict[str, dict[str, list]]]:
                 "hidden": [1, T, G],
                 "f_hist": [K - 1, Dr],
                 "f_valid": [K - 1],
-                **({"trans": [1, 3]} if cfg.refiner_scale else {}),
+                "trans": [1, 3],
             },
-            "outputs": {"dw": [1, 3], "f": [1, Dr], **({"ds": [1, 1]} if cfg.refiner_scale else {})},
+            # fixed for every refiner: one without a length head gives ds = 0
+            "outputs": {"dw": [1, 3], "f": [1, Dr], "ds": [1, 1]},
         }
     return specs
 
@@ -104,13 +105,15 @@ class RefinerGraph(nn.Module):
         super().__init__()
         self.model = model
 
-    def forward(self, q, hidden_prev, hidden, f_hist, f_valid, trans=None):
+    def forward(self, q, hidden_prev, hidden, f_hist, f_valid, trans):
         m, s = self.model, self.model.cfg.n_special
         f = m.refiner.pair_feature(q, hidden_prev[:, s:], hidden[:, s:], trans)  # [1, Dr]
         window = torch.cat([f_hist[None], f[:, None]], dim=1)  # [1, K, Dr]
         valid = torch.cat([f_valid > 0.5, torch.ones_like(f_valid[:1], dtype=torch.bool)])[None]  # [1, K]
         dw, ds = m.refiner.temporal(window, valid)
-        return (dw, f) if ds is None else (dw, f, ds)
+        if ds is None:  # the graph keeps its input and output either way (0 x trans keeps trans in the graph)
+            ds = trans[:, :1] * 0.0  # [1, 1]
+        return dw, f, ds
 
 
 WRAPPERS = {

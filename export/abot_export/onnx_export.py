@@ -19,7 +19,6 @@ from .model import ABotRecon
 
 log = logging.getLogger(__name__)
 
-SCHEMA_VERSION = 1
 PACKAGE_FORMAT = "abot-edge-package"
 OPSET = 20
 PRECISIONS = ("fp32", "fp16")
@@ -87,7 +86,7 @@ def export_package(
     real training frames were fitted). ``metric_check``: how far the metres
     held on real recordings (``abot_edge.package.metric_check_from``)."""
     import onnx
-    from abot_edge.package import check_map_conf, check_step_smooth, sha256_file
+    from abot_edge.package import SCHEMA_VERSION, check_map_conf, check_step_smooth, sha256_file
 
     if precision not in PRECISIONS:
         raise ValueError(f"unknown {precision=}; one of {PRECISIONS}")

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from .errors import PackageError
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: fixed graph inputs and outputs (the refiner always takes trans, gives ds)
 PACKAGE_FORMAT = "abot-edge-package"
 GRAPH_NAMES = ("encoder", "decoder_step", "dense_head", "refiner")
 REQUIRED_GRAPHS = ("encoder", "decoder_step", "dense_head")
@@ -205,6 +205,13 @@ def load_package(
     if manifest.get("format") != PACKAGE_FORMAT:
         raise PackageError(f"{str(mpath)!r}: format={manifest.get('format')!r}, expected {PACKAGE_FORMAT!r}")
     version = manifest.get("schema_version")
+    if isinstance(version, int) and version < SCHEMA_VERSION:
+        src = manifest.get("source", {})
+        ck = f" (its checkpoint: {src['file']}, sha256 {str(src.get('sha256', ''))[:12]}...)" if src.get("file") else ""
+        raise PackageError(
+            f"{str(mpath)!r}: schema_version={version} is older than this SDK's {SCHEMA_VERSION} (graph inputs and "
+            f"outputs changed); re-export it: abot-edge export --checkpoint CKPT.safetensors --out DIR{ck}"
+        )
     if version != SCHEMA_VERSION:
         raise PackageError(
             f"{str(mpath)!r}: unknown schema_version={version!r}; this SDK reads schema_version={SCHEMA_VERSION} "

@@ -267,7 +267,8 @@ class StreamingReconstructor:
             self._dw = z(g["refiner"].outputs["dw"])
             self._f = z(g["refiner"].outputs["f"])
             # a refiner that also corrects the step's length (config refiner_scale)
-            self._ds = z(g["refiner"].outputs["ds"]) if "ds" in g["refiner"].outputs else None
+            self._ds = z(g["refiner"].outputs["ds"])
+            self._length_head = bool(pkg.config.get("refiner_scale", False))
         enc_in = {"image": self._image}
         if self._stem_prev:
             enc_in["image_prev"] = self._image_prev
@@ -403,14 +404,13 @@ class StreamingReconstructor:
                     "f_hist": self._f_hist,
                     "f_valid": self._f_valid,
                 }
-                r_out = {"dw": self._dw, "f": self._f}
-                if self._ds is not None:
-                    r_in["trans"], r_out["ds"] = self._trans, self._ds
+                r_in["trans"] = self._trans
+                r_out = {"dw": self._dw, "f": self._f, "ds": self._ds}
                 self._ref.bind(r_in, r_out)
                 lat["refiner"] = self._ref.run()
                 dw = self._dw[0].astype(np.float64)
                 R = R @ so3_exp(dw)
-                if self._ds is not None:
+                if self._length_head:  # a refiner without the head gives ds = 0: the step stays as it is
                     ds = float(self._ds[0, 0])
                     t = t * np.exp(ds)
                 self._f_hist[:-1] = self._f_hist[1:]

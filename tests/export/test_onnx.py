@@ -17,7 +17,7 @@ def test_verify_tiny_fp32_over_3k_frames(tiny_package):
 
 def test_manifest_contents(tiny_package):
     m = json.loads((tiny_package / "manifest.json").read_text())
-    assert m["schema_version"] == 1 and m["precision"] == "fp32" and m["window"] == 12
+    assert m["schema_version"] == 2 and m["precision"] == "fp32" and m["window"] == 12
     assert set(m["graphs"]) == {"encoder", "decoder_step", "dense_head", "refiner"}
     kv = m["graphs"]["decoder_step"]["inputs"]["kv_cache"]["shape"]
     assert kv == [12, 2, 2, 2, 121, 32]  # slot-major: [K, Lg, 2, heads, T, dh]
@@ -55,6 +55,24 @@ def test_missing_file_is_rejected(pkg_copy):
     (pkg_copy / "refiner.onnx").unlink()
     with pytest.raises(PackageError, match="'refiner.onnx' listed in manifest.json is missing"):
         load_package(pkg_copy)
+
+
+def test_an_older_package_is_refused_with_how_to_re_export(pkg_copy):
+    _edit_manifest(pkg_copy, lambda m: m.update(schema_version=1))
+    with pytest.raises(PackageError, match="re-export it: abot-edge export --checkpoint"):
+        load_package(pkg_copy)
+
+
+def test_every_refiner_graph_has_the_same_inputs_and_outputs(tiny_package):
+    """A refiner without the length head still takes trans and gives ds = 0."""
+    from abot_edge import StreamingReconstructor
+
+    pkg = load_package(tiny_package)
+    assert not pkg.config["refiner_scale"]
+    assert set(pkg.graphs["refiner"].inputs) >= {"trans"} and pkg.graphs["refiner"].outputs["ds"] == [1, 1]
+    with StreamingReconstructor(tiny_package, pose_only=True) as rec:
+        rs = [rec.step(np.full((40, 60, 3), 80 + 20 * i, np.uint8)) for i in range(3)]
+        assert all(r.ds is None for r in rs) and float(rec._ds[0, 0]) == 0.0
 
 
 def test_unknown_schema_version_is_rejected(pkg_copy):
