@@ -166,3 +166,77 @@ def run_bench(
     for k in ("torch_fps", "nocache_fps", "speedup_vs_torch", "speedup_vs_nocache"):
         out.setdefault(k, None)
     return out
+
+
+PIPELINE_STAGES = ("step", "map", "writers")
+
+
+def run_pipeline_bench(
+    model_dir,
+    frames: int = 300,
+    provider: str = "cpu",
+    threads: int | None = None,
+    warmup: int = 32,
+    out_dir=None,
+    fps_in: float = 30.0,
+) -> dict:
+    """``run``'s pipeline as a user runs it, source decoding excluded: the
+    frames are made beforehand at the camera's size (640x480, fitted by the
+    SDK each step); then per frame the step with its defaults (KLT tracks,
+    the still check, the package's step filter, the dense head), the voxel
+    map and the trajectory writers. ``pipeline_fps`` and the mean latency of
+    each stage (``ms_per_frame``: ``step`` split into its graphs and the
+    tracks, ``map``, ``writers``)."""
+    import tempfile
+    from pathlib import Path
+
+    from .mapping import VoxelMap
+    from .writers import TrajectoryWriter
+
+    rec = StreamingReconstructor(
+        model_dir, provider=provider, threads=threads, track_refine="direction", step_smooth_s="auto"
+    )
+    vmap = VoxelMap(conf_threshold=rec.package.map_conf)
+    data = make_frames(frames + warmup, 480, 640)
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(out_dir or tmp)
+        root.mkdir(parents=True, exist_ok=True)
+        traj = TrajectoryWriter(root / "trajectory_tum.txt", root / "trajectory_kitti.txt")
+        for i in range(warmup):
+            rec.step(data[i], timestamp=i / fps_in)
+        rec.reset()
+        rec.reset_latency()
+        ms = dict.fromkeys(PIPELINE_STAGES, 0.0)
+        gc.collect()
+        t0 = time.perf_counter()
+        for i in range(frames):
+            a = time.perf_counter()
+            res = rec.step(data[warmup + i], timestamp=i / fps_in)
+            b = time.perf_counter()
+            if res.points_world is not None:
+                vmap.insert(res.points_world, res.conf, res.image)
+            c = time.perf_counter()
+            traj.write(res.T_world_cam, res.timestamp)
+            d = time.perf_counter()
+            ms["step"] += (b - a) * 1e3
+            ms["map"] += (c - b) * 1e3
+            ms["writers"] += (d - c) * 1e3
+        elapsed = time.perf_counter() - t0
+        traj.close()
+    out = {
+        "model": str(model_dir),
+        "provider": provider,
+        "frames": frames,
+        "camera_size": [480, 640],
+        "pipeline": {"track_refine": "direction", "step_smooth_s": rec.step_filter.tau_s if rec.step_filter else None},
+        "pipeline_fps": frames / elapsed,
+        "ms_per_frame": {
+            "total": 1e3 * elapsed / frames,
+            **{k: v / frames for k, v in ms.items()},
+            "step_parts": rec.graph_latency_ms(),
+        },
+        "map_points": len(vmap),
+        "peak_memory_mb": round(rss_mb(), 2),
+    }
+    rec.close()
+    return out

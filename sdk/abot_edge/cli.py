@@ -861,8 +861,12 @@ def _sequences(spec: str) -> list[tuple[str, str]]:
 
 
 def cmd_bench(args) -> int:
-    from .bench import run_bench
+    from .bench import run_bench, run_pipeline_bench
 
+    if args.pipeline:
+        return _emit(
+            run_pipeline_bench(args.model, frames=args.frames, provider=args.provider, threads=args.threads), args.out
+        )
     res = run_bench(
         args.model,
         frames=args.frames,
@@ -1279,6 +1283,12 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--frames", type=int, default=300)
     b.add_argument("--warmup", type=int, default=64)
     b.add_argument("--pose-only", action="store_true")
+    b.add_argument(
+        "--pipeline",
+        action="store_true",
+        help="run's pipeline as a user runs it (tracks, filter, dense, map, writers; decode excluded): pipeline_fps "
+        "and the latency of each stage",
+    )
     b.add_argument("--provider", default="cpu")
     b.add_argument("--threads", type=int, default=None)
     b.add_argument("--torch-frames", type=int, default=100, help="frames for the torch and no-cache baselines")

@@ -44,3 +44,22 @@ def test_bench_with_track_refinement_times_the_tracks(tiny_package):
     ms = r["ms_per_frame"]
     assert r["track_refine"] == "rotation" and {"dense_head", "tracks"} <= set(ms)
     assert ms["total"] >= sum(v for k, v in ms.items() if k != "total")
+
+
+def test_pipeline_bench_reports_every_stage_of_runs_pipeline(tiny_package, tmp_path):
+    """``bench --pipeline``: the stages add up to the frame time measured in
+    the same run, the step's parts include the tracks (run's default), and
+    the trajectory and map it kept are real."""
+    from abot_edge.bench import PIPELINE_STAGES, run_pipeline_bench
+
+    r = run_pipeline_bench(tiny_package, frames=12, warmup=3, out_dir=tmp_path)
+    ms = r["ms_per_frame"]
+    assert set(PIPELINE_STAGES) <= set(ms) and {"encoder", "decoder_step", "dense_head", "tracks"} <= set(
+        ms["step_parts"]
+    )
+    parts = sum(ms[k] for k in PIPELINE_STAGES)
+    assert 0.9 * ms["total"] <= parts <= ms["total"]
+    assert abs(r["pipeline_fps"] * ms["total"] / 1e3 - 1) < 1e-6
+    assert sum(ms["step_parts"].values()) <= ms["step"] * 1.05
+    rows = [ln for ln in (tmp_path / "trajectory_tum.txt").read_text().splitlines() if not ln.startswith("#")]
+    assert len(rows) == 12 and r["map_points"] > 0
