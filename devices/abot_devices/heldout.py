@@ -201,16 +201,19 @@ def evaluate_sequence(
     fps: float = 15.0,
     track_refine: str | None = None,
     step_smooth_s: float | None = None,
+    fov_deg: float = 70.0,
 ) -> dict:
     """One held-out sequence (``fps``: the camera's rate; the published
-    table is at 15). ``recon_every=n`` also scores the dense points of every
-    n-th frame (rendered at the package resolution so pixels correspond).
+    table is at 15; ``width``, ``height``, ``fov_deg``: the simulated camera,
+    which the SDK fits to the package's input as it fits any camera).
+    ``recon_every=n`` also scores the dense points of every n-th frame
+    (rendered at the package resolution so pixels correspond).
     ``track_refine``: the SDK's track refinement mode (None: off);
     ``step_smooth_s``: the SDK's step-length filter (None: off)."""
     if recon_every:
         pkg = load_package(model_dir)
         width, height = pkg.width, pkg.height
-    cam = SimCamera(scene, traj, n_frames=n_frames, width=width, height=height, seed=seed, fps=fps)
+    cam = SimCamera(scene, traj, n_frames=n_frames, width=width, height=height, seed=seed, fps=fps, fov_deg=fov_deg)
     images = [f.image for f in cam]
     T_gt = cam.poses
     t = cam.times
@@ -291,9 +294,12 @@ def heldout_table(
     track_refine: str | None = None,
     seed_base: int = HELDOUT_SEED_BASE,
     step_smooth_s: float | None = None,
+    camera: tuple[int, int, float] | None = None,
 ) -> dict:
     """Sequence ``k``'s seed ``s`` is ``seed_base + 100 k + s``; the published
-    table is the default ``sequences`` from ``HELDOUT_SEED_BASE``. A lower
+    table is the default ``sequences`` from ``HELDOUT_SEED_BASE``. ``camera``:
+    ``(width, height, hfov_deg)`` of the simulated camera (default 504x280 at 70
+    degrees, the model's own aspect; e.g. ``(620, 188, 81)``: KITTI's). A lower
     base scores other seeds (validation: 500 is outside both ranges)."""
     if seed_base < TRAIN_SEEDS[1] and seed_base + 100 * len(sequences) > TRAIN_SEEDS[0]:
         raise ValueError(f"{seed_base=} overlaps the training seeds {TRAIN_SEEDS}; pick one outside them")
@@ -313,6 +319,7 @@ def heldout_table(
                     fps=fps,
                     track_refine=track_refine,
                     step_smooth_s=step_smooth_s,
+                    **({"width": camera[0], "height": camera[1], "fov_deg": camera[2]} if camera else {}),
                 )
             )
     methods = [m for m in ("model", "constant_velocity", "classical_vo") if m in rows[0]]
@@ -344,6 +351,7 @@ def heldout_table(
         "track_refine": track_refine,
         "step_smooth_s": step_smooth_s,
         "seed_base": seed_base,
+        "camera": list(camera) if camera else None,
         "sequences": [f"{sc}:{tr}" for sc, tr in sequences],
         "rows": rows,
         "mean": mean,

@@ -805,6 +805,18 @@ def _emit(res: dict, out: str | None) -> int:
     return 0
 
 
+def _camera(spec: str | None) -> tuple[int, int, float] | None:
+    """``WxH@HFOV`` (e.g. 620x188@81) -> (width, height, hfov_deg)."""
+    if spec is None:
+        return None
+    import re
+
+    m = re.fullmatch(r"(\d+)x(\d+)@([\d.]+)", spec)
+    if not m or not 10 <= float(m.group(3)) < 170 or min(int(m.group(1)), int(m.group(2))) < 16:
+        raise AbotEdgeError(f"--camera {spec!r}: expected WIDTHxHEIGHT@HFOV_DEG, e.g. 620x188@81")
+    return int(m.group(1)), int(m.group(2)), float(m.group(3))
+
+
 def cmd_heldout(args) -> int:
     from abot_devices.heldout import heldout_table
 
@@ -818,6 +830,7 @@ def cmd_heldout(args) -> int:
         fps=args.fps,
         track_refine=_track_mode(args),
         step_smooth_s=_step_smooth(args),
+        camera=_camera(args.camera),
         **({"seed_base": args.seed_base} if args.seed_base is not None else {}),
         **({"sequences": _sequences(args.sequences)} if args.sequences else {}),
     )
@@ -1274,6 +1287,12 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=None,
         help="sequence k, seed s -> SEED_BASE + 100 k + s (default: the held-out range; 500: validation)",
+    )
+    ho.add_argument(
+        "--camera",
+        default=None,
+        metavar="WxH@HFOV",
+        help="the simulated camera's size and horizontal field of view (default 504x280@70; KITTI's: 620x188@81)",
     )
     ho.add_argument("--out", default=None)
     ho.set_defaults(fn=cmd_heldout)

@@ -298,3 +298,10 @@ def test_heldout_cli_takes_sequences_and_a_seed_base(tiny_package, tmp_path, cap
     ] == "real:fr1_xyz@2"
     assert main([*argv, "--sequences", "moon:drive"]) == 2
     assert "SCENE:TRAJECTORY" in capsys.readouterr().err
+    # another camera: KITTI's aspect and field of view, fitted by the SDK
+    argv2 = [*argv, "--sequences", "street:drive", "--seed-base", "500", "--camera", "124x38@81", "--out", str(out)]
+    assert main(argv2) == 0
+    res = json.loads(out.read_text())
+    assert res["camera"] == [124, 38, 81.0]
+    assert main([*argv, "--camera", "wide"]) == 2
+    assert "WIDTHxHEIGHT@HFOV_DEG" in capsys.readouterr().err
