@@ -208,3 +208,25 @@ def load_pi3(model: ABotRecon, path: str | Path) -> LoadReport:
         len(report.unexpected),
     )
     return report
+
+
+def blend_checkpoints(start: str | Path, tuned: str | Path, alpha: float, out: str | Path) -> Path:
+    """Weight-space interpolation ``(1 - alpha) * start + alpha * tuned`` of two
+    checkpoints of one config (WiSE-FT, Wortsman et al. 2022: a fine-tune
+    blended with its starting point keeps more of what the start knew while
+    keeping much of the fine-tune's gain). Integer buffers come from ``tuned``.
+    The result is an ordinary checkpoint whose ``extra`` names both parents."""
+    if not 0.0 <= alpha <= 1.0:
+        raise ValueError(f"{alpha=} must be in [0, 1]")
+    a, ea = load_checkpoint(start)
+    b, eb = load_checkpoint(tuned)
+    if a.cfg != b.cfg:
+        raise ValueError(f"configs differ: {a.cfg.name} and {b.cfg.name}; blend checkpoints of one model")
+    sa, sb = a.state_dict(), b.state_dict()
+    mixed = {k: ((1 - alpha) * sa[k] + alpha * v) if v.is_floating_point() else v for k, v in sb.items()}
+    b.load_state_dict(mixed)
+    extra = {
+        "blend": {"start": file_sha256(start), "tuned": file_sha256(tuned), "alpha": alpha},
+        "stage": eb.get("stage", ea.get("stage")),
+    }
+    return save_checkpoint(b, out, extra)

@@ -436,6 +436,19 @@ def _metric_check(path: str | None) -> dict | None:
         raise AbotEdgeError(f"--metric-check {path!r}: {e} (write one with `abot-edge validate --out FILE`)") from None
 
 
+def cmd_blend(args) -> int:
+    """A fine-tune blended in weight space with the checkpoint it started from."""
+    _need_export()
+    from abot_export.checkpoint import blend_checkpoints
+
+    try:
+        out = blend_checkpoints(args.start, args.tuned, args.alpha, args.out)
+    except (ValueError, FileNotFoundError) as e:
+        raise AbotEdgeError(f"blend: {e}") from None
+    print(json.dumps({"out": str(out), "alpha": args.alpha}))
+    return 0
+
+
 def cmd_verify(args) -> int:
     _need_export()
     from abot_export.verify import verify_package
@@ -1098,6 +1111,16 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--width", type=int, default=None)
     e.add_argument("--out", required=True)
     e.set_defaults(fn=cmd_export)
+
+    bl = sub.add_parser(
+        "blend",
+        help="(1 - alpha) x START + alpha x TUNED in weight space (a fine-tune blended with its start; needs export)",
+    )
+    bl.add_argument("start", help="the checkpoint the fine-tune started from")
+    bl.add_argument("tuned", help="the fine-tuned checkpoint (same config)")
+    bl.add_argument("--alpha", type=float, default=0.5, help="weight of TUNED (0: START, 1: TUNED)")
+    bl.add_argument("--out", required=True)
+    bl.set_defaults(fn=cmd_blend)
 
     v = sub.add_parser("verify", help="check a package against the PyTorch reference")
     v.add_argument("model_dir")

@@ -563,3 +563,35 @@ def test_train_cli_mixes_real_recordings(tmp_path, monkeypatch, capsys):
     assert main([*base, "--real", str(tmp_path / "nothing")]) == 2
     err = capsys.readouterr().err
     assert "--fov" in err and "not a folder" in err
+
+
+def test_blend_interpolates_weights_and_refuses_other_configs(tmp_path, capsys):
+    from abot_edge.cli import main
+    from abot_export.checkpoint import load_checkpoint, save_checkpoint
+
+    a, b = build_model(CFG, seed=0), build_model(CFG, seed=1)
+    save_checkpoint(a, tmp_path / "a.safetensors")
+    save_checkpoint(b, tmp_path / "b.safetensors")
+    out = tmp_path / "m.safetensors"
+    assert (
+        main(
+            [
+                "blend",
+                str(tmp_path / "a.safetensors"),
+                str(tmp_path / "b.safetensors"),
+                "--alpha",
+                "0.25",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
+    m, extra = load_checkpoint(out)
+    sa, sb, sm = a.state_dict(), b.state_dict(), m.state_dict()
+    k = next(k for k, v in sa.items() if v.is_floating_point() and not torch.equal(v, sb[k]))
+    assert torch.allclose(sm[k], 0.75 * sa[k] + 0.25 * sb[k], atol=1e-6)
+    assert extra["blend"]["alpha"] == 0.25 and len(extra["blend"]["start"]) == 64
+    save_checkpoint(build_model(get_config("tiny"), seed=0), tmp_path / "c.safetensors")
+    assert main(["blend", str(tmp_path / "a.safetensors"), str(tmp_path / "c.safetensors"), "--out", str(out)]) == 2
+    assert "configs differ" in capsys.readouterr().err
