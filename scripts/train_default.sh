@@ -6,12 +6,15 @@
 #   start   the simulator-trained edge-scale model this one was fine-tuned from,
 #           taken from the git history (commit 0f44e88, runs/edge_s12_scale_A/final;
 #           its own recipe is in that commit's scripts/train_default.sh)
-#   real    stage II (all but the confidence branch; the refiner at its own rate) on
-#           40% real clips (7-Scenes frames 0-799, TartanAir office; fitted to the
-#           input as the SDK fits frames) and 60% simulated clips (recorded and
-#           synthetic trajectories, varied speeds), photometric augmentation on
-#           60% of the clips, the simulated field of view drawn from 50-95 degrees,
-#           10% of the clips with a stop; 2400 steps
+#   real    stage II (all but the confidence branch) on 30% real clips (7-Scenes
+#           frames 0-799, TartanAir office; fitted to the input as the SDK fits
+#           frames; strides 1-4 of each recording's own frames) and 70% simulated
+#           clips (recorded and synthetic trajectories, varied speeds), photometric
+#           augmentation on half of the clips, the simulated field of view drawn
+#           from 50-95 degrees, 10% of the clips with a stop; lr 2e-5; 2400 steps
+#   blend   0.5 x start + 0.5 x real in weight space (abot-edge blend; WiSE-FT): alpha
+#           chosen on validation (the simulated validation seeds within 10% of the
+#           start's, the best real 7-Scenes validation; docs/training_log.md)
 #   check   abot-edge validate on the real splits (7-Scenes 800-999 never trained on,
 #           the EuRoC still camera never trained on) -> the package's metric check
 #   export  the package with its map threshold, filter constant and metric check
@@ -40,11 +43,12 @@ fi
 
 OMP_NUM_THREADS="$T" .venv/bin/abot-edge train --config edge-scale --threads "$T" --ckpt-every 100 \
   --stage II --steps 2400 --warmup 50 --clip-len 10 --sim-fps 15 --interval 1,2 --w-len 0.2 --w-len-rel 3.0 \
-  --units metric --ema 0.99 --mix with-real-varied --data sim:1200000 --init "$START" \
-  --real "$DATA/sevenscenes@0:800" --real "$DATA/tartanair_189" --real-share 0.4 \
-  --augment 0.6 --fov 50,95 --hold 0.1 --lr 3e-5 --lr-refiner 5e-5 --out "$OUT/real"
+  --units metric --ema 0.99 --mix with-real-varied --data sim:1300000 --init "$START" \
+  --real "$DATA/sevenscenes@0:800" --real "$DATA/tartanair_189" --real-share 0.3 --real-interval 1,4 \
+  --augment 0.5 --fov 50,95 --hold 0.1 --lr 2e-5 --lr-refiner 2e-5 --out "$OUT/real"
 
-CKPT="$OUT/real/last/ema.safetensors"
+CKPT="$OUT/blend/ema.safetensors"
+[ -f "$CKPT" ] || .venv/bin/abot-edge blend "$START" "$OUT/real/last/ema.safetensors" --alpha 0.5 --out "$CKPT"
 .venv/bin/abot-edge export --checkpoint "$CKPT" --step-smooth 1.0 --map-conf 0.2 --out "$OUT/candidate"
 .venv/bin/abot-edge validate --model "$OUT/candidate" \
   --recording "sevenscenes_val=$DATA/sevenscenes@800:1000" --recording "euroc_still=$DATA/euroc_v101" \
