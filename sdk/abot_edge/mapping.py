@@ -52,19 +52,28 @@ class VoxelMap:
         if not len(pts):
             return 0
         keys = self._hash(np.floor(pts / self.voxel_size))
-        all_keys = np.concatenate([self.keys, keys])
-        uniq, inv = np.unique(all_keys, return_inverse=True)
-        sums = np.zeros((len(uniq), 3))
-        cols = np.zeros((len(uniq), 3))
-        counts = np.zeros(len(uniq), np.int64)
-        old = len(self.keys)
-        sums[inv[:old]] += self.sums
-        cols[inv[:old]] += self.colors
-        counts[inv[:old]] += self.counts
-        np.add.at(sums, inv[old:], pts)
-        np.add.at(cols, inv[old:], col)
-        np.add.at(counts, inv[old:], 1)
-        self.keys, self.sums, self.colors, self.counts = uniq, sums, cols, counts
+        # this frame's voxels first (sums by bincount), then merged into the
+        # sorted map: cost per frame grows with the frame, plus one copy of
+        # the map only when the frame adds voxels
+        ukeys, inv = np.unique(keys, return_inverse=True)
+        n = len(ukeys)
+        f_counts = np.bincount(inv, minlength=n).astype(np.int64)
+        f_sums = np.stack([np.bincount(inv, weights=pts[:, k], minlength=n) for k in range(3)], 1)
+        f_cols = np.stack([np.bincount(inv, weights=col[:, k], minlength=n) for k in range(3)], 1)
+        pos = np.searchsorted(self.keys, ukeys)
+        found = pos < len(self.keys)
+        found[found] = self.keys[pos[found]] == ukeys[found]
+        at = pos[found]
+        self.sums[at] += f_sums[found]
+        self.colors[at] += f_cols[found]
+        self.counts[at] += f_counts[found]
+        new = ~found
+        if new.any():
+            where = pos[new]
+            self.keys = np.insert(self.keys, where, ukeys[new])
+            self.sums = np.insert(self.sums, where, f_sums[new], axis=0)
+            self.colors = np.insert(self.colors, where, f_cols[new], axis=0)
+            self.counts = np.insert(self.counts, where, f_counts[new])
         return int(len(pts))
 
     def points(self) -> tuple[np.ndarray, np.ndarray]:

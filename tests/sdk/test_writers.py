@@ -50,3 +50,23 @@ def test_voxel_map_is_bounded_by_volume_not_frames(rng):
     pts, _ = vm.points()
     assert pts.min() >= 0 and pts.max() <= 1
     assert VoxelMap().confident_fraction() is None
+
+
+def test_voxel_map_means_equal_a_per_voxel_reference(rng):
+    """Each voxel's point and colour are the means of every confident point
+    that fell in it, over all frames (a dict-of-lists reference)."""
+    vm = VoxelMap(voxel_size=0.25, conf_threshold=0.3, max_points_per_frame=10**6)
+    ref: dict = {}
+    for f in range(6):
+        pts = (rng.normal(size=(500, 3)) + [0.3 * f, 0, 0]).astype(np.float32)
+        col = rng.random((500, 3)).astype(np.float32)
+        conf = rng.random(500).astype(np.float32)
+        vm.insert(pts, conf, col)
+        for p, c, k in zip(pts, col, conf, strict=True):
+            if k >= 0.3:
+                ref.setdefault(tuple(np.floor(p / 0.25).astype(int)), []).append(np.r_[p, c])
+    pts, cols = vm.points()
+    assert len(vm) == len(ref)
+    got = {tuple(np.floor(p / 0.25).astype(int)): np.r_[p, c] for p, c in zip(pts, cols, strict=True)}
+    for key, rows in ref.items():
+        np.testing.assert_allclose(got[key], np.mean(rows, 0), atol=1e-5)
