@@ -185,6 +185,12 @@ def test_errors_name_the_topics_and_the_fix(tmp_path, frames, capsys):
     assert "/cam/image_raw\tsensor_msgs/msg/Image\t8" in capsys.readouterr().out
     with pytest.raises(SourceError, match="--topic"):
         open_source(str(tmp_path), topic="/cam/image_raw")
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    with Writer1(tmp_path / "imu.bag") as w:
+        c = w.add_connection("/imu", "std_msgs/msg/String", typestore=ts)
+        w.write(c, T0, ts.serialize_ros1(ts.types["std_msgs/msg/String"](data="x"), "std_msgs/msg/String"))
+    with pytest.raises(SourceError, match="no sensor_msgs Image or CompressedImage topic .*topics: /imu"):
+        BagSource(tmp_path / "imu.bag")
     (tmp_path / "junk.bag").write_bytes(b"not a bag at all")
     with pytest.raises(SourceError, match="not a readable bag"):
         BagSource(tmp_path / "junk.bag")
