@@ -267,7 +267,7 @@ PRESETS["edge-coarse"] = PRESETS["edge"].with_(name="edge-coarse", stem_coarse=T
 # + an explicit correlation of the pair: tokens that say how far the image moved
 PRESETS["edge-corr"] = PRESETS["edge-coarse"].with_(name="edge-corr", stem_corr=4)
 
-# + a refiner that also corrects each step's length from the window (session 12)
+# + a refiner that also corrects each step's length from the window
 PRESETS["edge-scale"] = PRESETS["edge"].with_(name="edge-scale", refiner_scale=True)
 
 # Measured parameter counts (total, and without the refiner); tests rebuild each

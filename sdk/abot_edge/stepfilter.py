@@ -1,7 +1,7 @@
 """Step-length smoothing: a motion prior on the model's weakest output.
 
 The model's rotation and translation direction are good frame by frame; its
-step *length* is not (models/MODEL_CARD.md, "Session 11": a per-frame log
+step *length* is not (docs/training_log.md: a per-frame log
 error of 0.1-0.45 whose lag-1 autocorrelation is 0.5-0.9 on the simulator's
 streets). A camera on a robot or a car does not change its speed by tens of
 percent in a fifteenth of a second, so ``run`` keeps a first-order filter on
@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import math
 
-DEFAULT_TAU_S: float | None = 1.0  # run's default (s): models/MODEL_CARD.md, "Session 11"
+DEFAULT_TAU_S: float | None = 1.0  # run's default (s), chosen on validation (docs/training_log.md)
 MIN_LEN = 1e-6  # a step shorter than this counts as this (log of zero)
 
 

@@ -19,8 +19,8 @@ The prior on the model's translation is loose along its own direction (its
 step *length* is its weakest output: a third of the truth on held-out
 drives) and tight across it (0.05 x the step, also chosen on validation
 sequences: at 0.3 a lateral slip of the translation traded against yaw and
-left street walks drifting). ``sigma_px`` 1 with ``gate`` 3 (session 8,
-validation): the same pixel thresholds as session 7's 0.5 px / 6, but the
+left street walks drifting). ``sigma_px`` 1 with ``gate`` 3 (chosen on
+validation): the same pixel thresholds as the earlier 0.5 px / 6, but the
 tracks weigh a quarter as much against the prior. Their errors are
 correlated (one texture, one lens), so as independent 0.5-px measurements
 they outvoted the model on street walks, where the parallax is small

@@ -181,7 +181,7 @@ def test_a_faster_simulated_camera_moves_less_per_frame():
 
 def test_stage_p_cli_draws_the_mix_it_is_given(tmp_path, monkeypatch):
     """``train --stage P --mix M``: the motion pretraining's clips come from M
-    (session 10: varied-speed drives for the street flow), at the given rate
+    (e.g. varied-speed drives for the street flow), at the given rate
     and strides."""
     import abot_export.train.motion as motion
     from abot_edge.cli import main

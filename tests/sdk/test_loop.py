@@ -284,9 +284,8 @@ def test_run_loop_closure_cli_writes_corrected_outputs(tmp_path):
 
     out = tmp_path / "run"
     # 400 frames (the loop scene's default is 300): the second orbit's first 100
-    # frames give the retrieval more than one chance. At 300 frames session 12's
-    # default proposed one candidate, which failed the photometric check
-    # (session 10's passed); at 400 both close loops (3 and 5 accepted).
+    # frames give the retrieval more than one chance (at 300 an earlier default
+    # proposed one candidate only, which failed the photometric check).
     src = "sim:loop?frames=400"
     argv = ["run", src, "--model", str(DEFAULT), "--out", str(out), "--loop-closure", "--threads", "2"]
     assert main(argv) == 0

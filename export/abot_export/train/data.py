@@ -137,7 +137,7 @@ TRAIN_MIX_DRIVES = (("street", "drive"),)
 TRAIN_MIX_DRIVE_HEAVY = TRAIN_MIX + 2 * TRAIN_MIX_DRIVES
 # the same with drives whose speed changes and stops (sim "drive-varied"):
 # the constant-speed drives let a model learn a street's speed as a prior
-# instead of measuring it (session 9)
+# instead of measuring it (docs/training_log.md)
 TRAIN_MIX_VARIED = tuple(("street", "drive-varied") if m == ("street", "drive") else m for m in TRAIN_MIX)
 TRAIN_MIX_VARIED_HEAVY = TRAIN_MIX_VARIED + 2 * (("street", "drive-varied"),)
 # with-real and varied together: the recorded trajectories, the constant-speed

@@ -122,7 +122,7 @@ def step_consistency_loss(T_rel_pred: torch.Tensor, T_world_gt: torch.Tensor, ep
     A Sim(3)-aligned trajectory forgives one scale for the whole stream, not
     a scale that changes from frame to frame; on streets the metric step's
     error is mostly such a wander (log error std 0.35-0.6 per frame with a
-    lag-1 autocorrelation of 0.6-0.7, session 11), which ``step_length_loss``
+    lag-1 autocorrelation of 0.6-0.7; docs/training_log.md), which ``step_length_loss``
     only sees mixed with the absolute scale the clip's appearance gives.
     """
     r = log_step_ratio(T_rel_pred, T_world_gt, eps)
