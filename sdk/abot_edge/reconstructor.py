@@ -266,7 +266,7 @@ class StreamingReconstructor:
             self._f_valid = z(r_in["f_valid"])
             self._dw = z(g["refiner"].outputs["dw"])
             self._f = z(g["refiner"].outputs["f"])
-            # a refiner that also corrects the step's length (config refiner_scale)
+            # the length head's log-length residual (0 from a refiner without the head)
             self._ds = z(g["refiner"].outputs["ds"])
             self._length_head = bool(pkg.config.get("refiner_scale", False))
         enc_in = {"image": self._image}

@@ -65,9 +65,11 @@ class TrackConfig:
     ``parallax_min_px`` but they moved less than ``parallax_ratio`` of it
     (a stopped car that the model still sees driving), the step shrinks by
     ``observed / (parallax_ratio x expected)``; 0 turns the check off. Tracks
-    that move no more than a still camera's do (``still_px``: the tracking
-    noise floor, measured on the simulator's still camera with sensor noise:
-    median 0.064 px, 99th percentile 0.084 px) make the step zero."""
+    that move no more than a still camera's do (``still_px``) make the step
+    zero: real handheld footage moves more on all but a few percent of its
+    frames (7-Scenes: 5th percentile 0.135 px), while a real still camera's
+    track noise (EuRoC) is 0.07-0.21 px, so some of its frames still pass
+    (docs/training_log.md)."""
 
     mode: str = "direction"
     max_corners: int = 400
