@@ -202,7 +202,8 @@ def run_stream(args) -> dict:
                 if fox is not None:
                     fox.log(res)
                 if vmap is not None and res.points_world is not None:
-                    vmap.insert(res.points_world, res.conf, res.image)
+                    with _whole_frame():  # the map is never left with half a frame in it
+                        vmap.insert(res.points_world, res.conf, res.image)
                 if args.npz:
                     write_frame_npz(out / "frames", res)
                 if lc is not None:

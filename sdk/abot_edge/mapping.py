@@ -63,17 +63,22 @@ class VoxelMap:
         pos = np.searchsorted(self.keys, ukeys)
         found = pos < len(self.keys)
         found[found] = self.keys[pos[found]] == ukeys[found]
-        at = pos[found]
+        new = ~found
+        if new.any():  # the grown arrays first, swapped in together: the map's arrays never disagree in length
+            where = pos[new]
+            grown = (
+                np.insert(self.keys, where, ukeys[new]),
+                np.insert(self.sums, where, f_sums[new], axis=0),
+                np.insert(self.colors, where, f_cols[new], axis=0),
+                np.insert(self.counts, where, f_counts[new]),
+            )
+            at = pos[found] + np.searchsorted(where, pos[found], side="right")  # the old voxels in the grown arrays
+            self.keys, self.sums, self.colors, self.counts = grown
+        else:
+            at = pos[found]
         self.sums[at] += f_sums[found]
         self.colors[at] += f_cols[found]
         self.counts[at] += f_counts[found]
-        new = ~found
-        if new.any():
-            where = pos[new]
-            self.keys = np.insert(self.keys, where, ukeys[new])
-            self.sums = np.insert(self.sums, where, f_sums[new], axis=0)
-            self.colors = np.insert(self.colors, where, f_cols[new], axis=0)
-            self.counts = np.insert(self.counts, where, f_counts[new])
         return int(len(pts))
 
     def points(self) -> tuple[np.ndarray, np.ndarray]:
