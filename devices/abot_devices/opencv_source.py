@@ -8,10 +8,10 @@ import time
 from pathlib import Path
 
 import cv2
-import numpy as np
 from abot_edge.errors import SourceError
 
 from .base import Frame, FrameSource
+from .datasets import imread_rgb
 
 log = logging.getLogger(__name__)
 IMAGE_EXT = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm"}
@@ -47,19 +47,11 @@ class FolderSource(FrameSource):
 
     def __iter__(self):
         for i, p in enumerate(self.files):
-            img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+            img = imread_rgb(p)
             if img is None:
                 self.stats["unreadable"] += 1
                 log.warning("unreadable image %s skipped", p)
                 continue
-            if img.dtype != np.uint8:
-                img = (img / (65535.0 if img.dtype == np.uint16 else img.max() or 1) * 255).astype(np.uint8)
-            if img.ndim == 2:
-                img = cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
-            elif img.shape[2] == 4:
-                img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
-            else:
-                img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
             self.stats["frames"] += 1
             yield Frame(img, self.t_ns.get(p.name, int(round(i * 1e9 / self.fps))), i)
 
