@@ -140,7 +140,7 @@ def run_stream(args) -> dict:
             provider={ep: name for name, ep in PROVIDERS.items()}.get(rec.provider_active, "cpu"),
         )
         # the corrected trajectory is rewritten (atomically) after every optimisation
-        lc.on_update = lambda lc_: lc_.write(out, with_map=False)
+        lc.on_update = lambda lc_: lc_.write(out, with_map=False, with_log=False)
     conf = rec.package.map_conf if args.conf is None else args.conf  # the package's own threshold unless told
     vmap = None if args.pose_only else VoxelMap(voxel_size=args.voxel, conf_threshold=conf)
     traj = TrajectoryWriter(out / "trajectory_tum.txt", out / "trajectory_kitti.txt")

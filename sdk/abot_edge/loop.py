@@ -75,18 +75,34 @@ class LoopConfig:
     kf_every: int = 3  # a keyframe every n frames
     context: int = 2  # frames before j (and before i) in the verification windows
     exclude_frames: int = 90  # never match the last n frames
-    top_k: int = 5
+    top_k: int = 10  # candidates a query takes from the index
     seq_len: int = 6  # keyframes in the sequence score
-    min_score: float = 0.5  # sequence score threshold (whitened cosine); verification does the rest
+    # a candidate's score: the mean of its single and sequence similarity
+    # (whitened cosines). On simulated and 7-Scenes revisits the true place
+    # ranked first in 22-25% of the queries and within the top 10 in 69-100%
+    # (measured), so the threshold is low and the checks below do the rest
+    min_score: float = 0.2
+    neighbours: int = 1  # keyframes either side of the best candidates also checked
+    precheck_per_query: int = 6  # candidates whose ORB matches are checked (fundamental-matrix RANSAC)
+    verify_per_query: int = 2  # of those, how many the model verifies (the expensive part)
+    min_f_inliers: int = 20  # fundamental-matrix inliers of the pre-check (false pairs: <= 17, measured)
+    retry_keyframes: int = 10  # a candidate that failed is not tried again by the next n queries
     nms_keyframes: int = 4  # after an accepted loop, skip this many keyframes' queries
     whiten_after: int = 40  # keyframes before the whitening is fitted (no queries before)
     whiten_cap: int = 1024  # refit as keyframes double, up to this many; then frozen
     max_dim: int = 128  # whitened descriptor size
-    max_rot_deg: float = 3.0  # forward/backward rotation disagreement
-    max_trans: float = 1.0  # forward/backward translation disagreement, in median odometry steps
-    min_inliers: int = 25  # PnP-RANSAC inliers each way
+    # Thresholds measured on true and false revisits (simulated loop scene and
+    # 7-Scenes; docs/results/loop_checks.json): true pairs that PnP verified
+    # disagree forward/backward by <= 10.3 deg and <= 0.18 median depths, the
+    # model's own rotation differs from PnP's by <= 18 deg (it stays near its
+    # motion prior across a 9-19 deg view change on real footage), NCC >= 0.77;
+    # false pairs never got more than 7 PnP inliers or 17 fundamental inliers
+    max_rot_deg: float = 8.0  # forward/backward rotation disagreement
+    max_trans_depth: float = 0.25  # forward/backward translation disagreement, in median depths of frame i
+    max_model_pnp_deg: float = 30.0  # the model's own joint-window rotation against PnP's
+    min_inliers: int = 20  # PnP-RANSAC inliers each way
     reproj_px: float = 2.0
-    min_ncc: float = 0.8  # photometric agreement of the warped point map
+    min_ncc: float = 0.7  # photometric agreement of the warped point map
     min_overlap: float = 0.3  # share of confident pixels of i that land inside j
     # PnP / photometric pixels: confidence >= this times the frame's median. With
     # a trained confidence, 0.5 also dropped the textured edges where ORB finds
@@ -104,6 +120,7 @@ class LoopConfig:
     loop_huber_k: float = 3.0  # Huber kernel of the final pass (whitened units)
     loop_outlier_ratio: float = 10.0  # a loop whose residual exceeds this many times the median is dropped
     queue_size: int = 8  # pending queries; when full the oldest is dropped (counted)
+    query_log: int = 2000  # queries kept (with their candidates' results) for loops.json
     graph_process: bool = True  # optimise in a child process (GTSAM holds the GIL while it solves)
     worker_nice: int = 10  # where SCHED_IDLE is not available, the worker thread's nice value
 
@@ -203,16 +220,22 @@ class PlaceIndex:
         a, b = self.white[i - L + 1 : i + 1], self.white[j - L + 1 : j + 1]
         return float((a * b).sum(1).mean())
 
-    def query(self, i: int, last_allowed: int) -> list[tuple[int, float, float]]:
-        """Candidates for keyframe ``i`` among ids ``<= last_allowed``:
-        ``(j, sequence score, single score)``, best sequence score first."""
+    def score(self, i: int, j: int) -> tuple[float, float, float]:
+        """-> (score, sequence score, single score) of keyframes (i, j)."""
+        single = float(self.white[i] @ self.white[j])
+        seq = self.seq_score(i, j)
+        return 0.5 * (single + seq), seq, single
+
+    def query(self, i: int, last_allowed: int) -> list[tuple[int, float, float, float]]:
+        """The ``top_k`` nearest keyframes to ``i`` among ids ``<= last_allowed``:
+        ``(j, score, sequence score, single score)``, best score first."""
         if not self.ready or last_allowed < 0:
             return []
         faiss = self._faiss
         k = min(self.cfg.top_k, last_allowed + 1)
         params = faiss.SearchParameters(sel=faiss.IDSelectorRange(0, last_allowed + 1))
-        D, idx = self.index.search(self.white[i : i + 1], k, params=params)
-        out = [(int(j), self.seq_score(i, int(j)), float(s)) for j, s in zip(idx[0], D[0], strict=True) if j >= 0]
+        _, idx = self.index.search(self.white[i : i + 1], k, params=params)
+        out = [(int(j), *self.score(i, int(j))) for j in idx[0] if j >= 0]
         return sorted(out, key=lambda c: -c[1])
 
     def nbytes(self) -> int:
@@ -269,16 +292,15 @@ def pnp_on_points(
     import cv2
 
     H, W = points_a.shape[:2]
-    orb = cv2.ORB_create(nfeatures=1000, scaleFactor=1.2, nlevels=4, edgeThreshold=11, patchSize=15, fastThreshold=10)
-    ka, da = orb.detectAndCompute(_gray(img_a), None)
-    kb, db = orb.detectAndCompute(_gray(img_b), None)
+    ka, da = orb_features(img_a)
+    kb, db = orb_features(img_b)
     info = {"matches": 0, "inliers": 0}
     if da is None or db is None or len(ka) < 8 or len(kb) < 8:
         return None, info
     pairs = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(da, db, k=2)
     good = [m[0] for m in pairs if len(m) == 2 and m[0].distance < 0.8 * m[1].distance]
-    pa = np.array([ka[m.queryIdx].pt for m in good], np.float64).reshape(-1, 2)
-    pb = np.array([kb[m.trainIdx].pt for m in good], np.float64).reshape(-1, 2)
+    pa = ka[[m.queryIdx for m in good]].astype(np.float64).reshape(-1, 2)
+    pb = kb[[m.trainIdx for m in good]].astype(np.float64).reshape(-1, 2)
     ia = np.clip(np.round(pa - 0.5).astype(int), 0, [W - 1, H - 1])
     ok = mask_a[ia[:, 1], ia[:, 0]]
     obj, img = points_a[ia[ok, 1], ia[ok, 0]].astype(np.float64), pb[ok]
@@ -312,10 +334,11 @@ def _median_depth(points: np.ndarray | None, conf: np.ndarray | None) -> float |
 class LoopVerifier:
     """Runs the model on joint windows with its own ONNX sessions."""
 
-    def __init__(self, model_dir, cfg: LoopConfig, provider: str = "cpu", threads: int = 1):
+    def __init__(self, model_dir, cfg: LoopConfig, provider: str = "cpu", threads: int = 1, stop=None):
         from .reconstructor import StreamingReconstructor
 
         self.cfg = cfg
+        self.stop = stop or (lambda: False)  # checked between model steps: a shutdown waits for one step at most
         self.rec = StreamingReconstructor(
             model_dir, provider=provider, threads=threads, verify_checksums=False, fallback_to_cpu=True
         )
@@ -327,10 +350,16 @@ class LoopVerifier:
         self.rec.reset()
         z_last = None
         for k, im in enumerate(context):
+            self._check_stop()
             r = self.rec.step(im, dense=k == len(context) - 1)
             z_last = _median_depth(r.points_cam, r.conf)
+        self._check_stop()
         r = self.rec.step(target, dense=True)
         return r.T_prev_cur, r.points_cam, r.conf, z_last
+
+    def _check_stop(self) -> None:
+        if self.stop():
+            raise _Stopped
 
     def _measure(self, ctx_b: np.ndarray, img_a: np.ndarray, img_b: np.ndarray):
         """Joint window (b's context, then a): the model's T_b_a, a's point map,
@@ -389,31 +418,28 @@ class LoopVerifier:
             "scale_i_over_j": scale,
             "scale_measured": bool(z_stream_i and z_stream_j),
         }
-        reasons = []
-        if Tp_j_i is None or Tp_i_j is None or min(inf_f["inliers"], inf_b["inliers"]) < cfg.min_inliers:
-            reasons.append("too few PnP inliers")
+        checks["pnp_found"] = Tp_j_i is not None and Tp_i_j is not None
+        if not checks["pnp_found"]:
             T = Tm_j_i
         else:
             Tb = Tp_i_j.copy()
             Tb[:3, 3] *= k_bf
             E = Tp_j_i @ Tb
-            rot = float(np.degrees(np.linalg.norm(so3_log(E[:3, :3]))))
-            trans = float(np.linalg.norm(E[:3, 3]) / unit)
-            checks.update(rot_disagree_deg=rot, trans_disagree_steps=trans)
-            if rot > cfg.max_rot_deg:
-                reasons.append("rotation disagreement")
-            if trans > cfg.max_trans:
-                reasons.append("translation disagreement")
+            z_i = zf_i or 1.0  # translations in the forward window's median depths of frame i
+            checks.update(
+                rot_disagree_deg=float(np.degrees(np.linalg.norm(so3_log(E[:3, :3])))),
+                trans_disagree_depth=float(np.linalg.norm(E[:3, 3]) / z_i),
+                trans_disagree_steps=float(np.linalg.norm(E[:3, 3]) / unit),
+                model_pnp_rot_deg=float(np.degrees(np.linalg.norm(so3_log(Tm_j_i[:3, :3].T @ Tp_j_i[:3, :3])))),
+                pnp_trans_depth=float(np.linalg.norm(Tp_j_i[:3, 3]) / z_i),
+            )
             # both directions measure the same edge: average them
             T = _average_T(Tp_j_i, inv_T(Tb))
         photo = photometric_check(
             imgs_i[-1], imgs_j[-1], pts_i, conf_i, T, self.cfg.conf_rel * float(np.median(conf_i)), f_i
         )
         checks.update(ncc=photo["ncc"], overlap=photo["overlap"])
-        if photo["ncc"] < cfg.min_ncc:
-            reasons.append("photometric")
-        if photo["overlap"] < cfg.min_overlap:
-            reasons.append("overlap")
+        reasons = judge(checks, cfg)
         checks["reasons"] = reasons
         T = T.copy()
         T[:3, 3] /= rho_j
@@ -421,6 +447,65 @@ class LoopVerifier:
 
     def close(self):
         self.rec.close()
+
+
+def judge(checks: dict, cfg: LoopConfig) -> list[str]:
+    """The verifier's decision from its measurements: the reasons a pair is
+    rejected (empty: accepted). Every gate is separate, so each can be tested
+    alone: PnP inliers both ways, forward/backward agreement (rotation,
+    translation in depths), the model's own rotation against PnP's, and the
+    warped point map's photometric agreement and overlap."""
+    reasons = []
+    if not checks.get("pnp_found") or min(checks["inliers_fwd"], checks["inliers_bwd"]) < cfg.min_inliers:
+        reasons.append("too few PnP inliers")
+    if checks.get("pnp_found"):
+        if checks["rot_disagree_deg"] > cfg.max_rot_deg:
+            reasons.append("rotation disagreement")
+        if checks["trans_disagree_depth"] > cfg.max_trans_depth:
+            reasons.append("translation disagreement")
+        if checks["model_pnp_rot_deg"] > cfg.max_model_pnp_deg:
+            reasons.append("model disagrees with PnP")
+    if checks["ncc"] < cfg.min_ncc:
+        reasons.append("photometric")
+    if checks["overlap"] < cfg.min_overlap:
+        reasons.append("overlap")
+    return reasons
+
+
+def fundamental_inliers(img_a: np.ndarray, img_b: np.ndarray, feats_a=None, feats_b=None) -> tuple[int, int]:
+    """The cheap pre-check of a candidate pair: ORB matches (ratio test) and
+    how many of them a fundamental matrix explains (RANSAC, 1 px) -> (matches,
+    inliers). ``feats_*``: ``orb_features`` already computed."""
+    import cv2
+
+    ka, da = feats_a if feats_a is not None else orb_features(img_a)
+    kb, db = feats_b if feats_b is not None else orb_features(img_b)
+    if da is None or db is None or len(ka) < 8 or len(kb) < 8:
+        return 0, 0
+    pairs = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(da, db, k=2)
+    good = [m[0] for m in pairs if len(m) == 2 and m[0].distance < 0.8 * m[1].distance]
+    if len(good) < 8:
+        return len(good), 0
+    pa = ka[[m.queryIdx for m in good]]
+    pb = kb[[m.trainIdx for m in good]]
+    F, mask = cv2.findFundamentalMat(pa, pb, cv2.FM_RANSAC, 1.0, 0.999)
+    return len(good), int(mask.sum()) if F is not None and mask is not None else 0
+
+
+def orb_features(img: np.ndarray):
+    """-> (keypoint positions [n, 2] float32, ORB descriptors [n, 32] uint8 or None)."""
+    kp, des = _orb().detectAndCompute(_gray(img), None)
+    return np.array([k.pt for k in kp], np.float32).reshape(-1, 2), des
+
+
+def _orb():
+    import cv2
+
+    return cv2.ORB_create(nfeatures=1000, scaleFactor=1.2, nlevels=4, edgeThreshold=11, patchSize=15, fastThreshold=10)
+
+
+class _Stopped(Exception):
+    """The loop closure is shutting down: the job in hand is dropped."""
 
 
 def _average_T(A: np.ndarray, B: np.ndarray) -> np.ndarray:
@@ -576,6 +661,9 @@ class _GraphProcess:
             raise res
         return res
 
+    def kill(self) -> None:
+        self.p.kill()
+
     def close(self) -> None:
         try:
             self.p.stdin.close()
@@ -655,7 +743,9 @@ class LoopClosure:
         self._steps: list[float] = []  # odometry step lengths (robust scale of the model's units)
         self.loops: list[LoopEdge] = []
         self.rejected: list[dict] = []
-        self.query_log: list[tuple] = []  # (keyframe, best candidate, sequence score, single score), the last 256
+        self.queries: list[dict] = []  # per query, each candidate and what became of it (the last `query_log`)
+        self._failed: dict[int, int] = {}  # candidate keyframe -> the query keyframe it last failed for
+        self._qfeat = None
         self._corr = None  # (corrected keyframe poses [n, 4, 4], n) from the last optimisation
         self._jobs: queue.Queue = queue.Queue(maxsize=self.cfg.queue_size)
         self._last_loop_kf = -(10**9)
@@ -663,10 +753,12 @@ class LoopClosure:
             "keyframes": 0,
             "queries": 0,
             "candidates": 0,
+            "prechecked_out": 0,
             "verified": 0,
             "accepted": 0,
             "rejected": 0,
             "jobs_dropped": 0,
+            "jobs_stopped": 0,  # interrupted by a shutdown that did not wait for them
             "images_dropped": 0,
             "optimisations": 0,
             "optimise_ms": 0.0,
@@ -679,6 +771,7 @@ class LoopClosure:
         self._pool = None
         self._graph_in_process = False  # set when the child process failed (the config is the caller's)
         self._stop = False
+        self._abort = False  # close(drain=False): the job in hand stops at its next model step
         self._worker = threading.Thread(target=self._run, name="abot-loop", daemon=True)
         self._worker.start()
 
@@ -787,6 +880,8 @@ class LoopClosure:
                 if kid is None:
                     return
                 self._process(kid)
+            except _Stopped:
+                self.stats["jobs_stopped"] += 1
             except Exception:  # the stream must go on; the error is logged and counted
                 log.exception("loop closure worker: keyframe %d", kid)
                 self.stats["worker_errors"] += 1
@@ -805,21 +900,72 @@ class LoopClosure:
                 return
             self.stats["queries"] += 1
             cands = self.index.query(kid, last)
-        if cands:
-            self.query_log.append((kid, *cands[0]))
-            del self.query_log[:-256]
-        cands = [c for c in cands if c[1] >= cfg.min_score and self._kf[c[0]].images is not None]
-        if not cands:
-            return
-        self.stats["candidates"] += 1
-        j, score, single = cands[0]
-        self.try_loop(kid, j, score)
+            cands = self._expand(kid, cands, last)
+        q = {"keyframe": kid, "frame": frame_i, "candidates": []}
+        self.queries.append(q)
+        del self.queries[: -cfg.query_log]
+        tried = 0
+        verified = 0
+        for j, score, seq, single in cands:
+            c = {"keyframe": j, "frame": self._kf_frames[j], "score": round(score, 4)}
+            c.update(seq=round(seq, 4), single=round(single, 4))
+            q["candidates"].append(c)
+            if score < cfg.min_score:
+                c["result"] = "score below min_score"
+                continue
+            if kid - self._failed.get(j, -(10**9)) <= cfg.retry_keyframes:
+                c["result"] = "failed recently"
+                continue
+            kj = self._kf.get(j)
+            if kj is None or kj.images is None:
+                c["result"] = "no images (memory budget)"
+                continue
+            if tried >= cfg.precheck_per_query or verified >= cfg.verify_per_query or self._abort:
+                c["result"] = "over the query's budget"
+                continue
+            tried += 1
+            self.stats["candidates"] += 1
+            matches, inl = fundamental_inliers(self._kf[kid].images[-1], kj.images[-1], self._query_features(kid))
+            c.update(f_matches=matches, f_inliers=inl)
+            if inl < cfg.min_f_inliers:
+                c["result"] = "pre-check: too few fundamental inliers"
+                self._failed[j] = kid
+                self.stats["prechecked_out"] += 1
+                continue
+            verified += 1
+            edge = self.try_loop(kid, j, score)
+            if edge is None:
+                self._failed[j] = kid
+                c["result"] = "rejected: " + ", ".join(self.rejected[-1]["checks"]["reasons"])
+                continue
+            c["result"] = "accepted"
+            break
+
+    def _expand(self, kid: int, cands: list, last: int) -> list:
+        """The index's candidates, with the ``neighbours`` keyframes either side
+        of the best three added (the best view of a place is often next to the
+        best descriptor match), scored the same way, best first."""
+        have = {c[0] for c in cands}
+        extra = []
+        for j, *_ in cands[:3]:
+            for d in range(1, self.cfg.neighbours + 1):
+                for n in (j - d, j + d):
+                    if 0 <= n <= last and n not in have:
+                        have.add(n)
+                        extra.append((n, *self.index.score(kid, n)))
+        return sorted(cands + extra, key=lambda c: -c[1])
+
+    def _query_features(self, kid: int):
+        """ORB features of the query keyframe, computed once per query."""
+        if self._qfeat is None or self._qfeat[0] != kid:
+            self._qfeat = (kid, orb_features(self._kf[kid].images[-1]))
+        return self._qfeat[1]
 
     def try_loop(self, i: int, j: int, score: float = float("nan")) -> LoopEdge | None:
         """Verify keyframes (i, j) with the model; on success add the edge and
         re-optimise. Public so a caller (or a test) can propose a pair."""
         if self._verifier is None:
-            self._verifier = LoopVerifier(self.model_dir, self.cfg, self.provider, self.threads)
+            self._verifier = LoopVerifier(self.model_dir, self.cfg, self.provider, self.threads, lambda: self._abort)
         ki, kj = self._kf[i], self._kf[j]
         imgs_i, imgs_j = ki.images, kj.images  # the budget may drop them meanwhile; these stay valid
         if imgs_i is None or imgs_j is None:
@@ -832,6 +978,7 @@ class LoopClosure:
         if not ok:
             self.stats["rejected"] += 1
             self.rejected.append({k: v for k, v in edge.as_dict().items() if k != "T_j_i"})
+            del self.rejected[: -self.cfg.query_log]
             log.info("loop %d<->%d rejected: %s", ki.frame, kj.frame, ", ".join(checks["reasons"]))
             return None
         self.stats["accepted"] += 1
@@ -855,6 +1002,8 @@ class LoopClosure:
                     self._pool = _GraphProcess()
                 corr, report = self._pool.call(*args)  # waits on a pipe, without the GIL
             except (OSError, EOFError) as e:
+                if self._abort:  # close(drain=False) ended the child mid-solve: the last trajectory stands
+                    raise _Stopped from e
                 log.warning("pose-graph process failed (%s); optimising in this process from now on", e)
                 self.stats["worker_errors"] += 1
                 self._pool, self._graph_in_process = None, True
@@ -902,28 +1051,27 @@ class LoopClosure:
         vm = VoxelMap(voxel_size=voxel_size, conf_threshold=-1.0, max_points_per_frame=10**9)
         with self._lock:
             kfs = [k for k in self._kf.values() if k.points is not None and len(k.points)]
-        for k in kfs:
-            p = k.points @ T[k.frame][:3, :3].T + T[k.frame][:3, 3]
-            vm.insert(p, np.ones(len(p)), k.colors.astype(np.float32) / 255.0)
+        if kfs:  # one insert of them all: one voxelisation, not one merge per keyframe
+            p = np.concatenate([k.points @ T[k.frame][:3, :3].T + T[k.frame][:3, 3] for k in kfs])
+            c = np.concatenate([k.colors for k in kfs]).astype(np.float32) / 255.0
+            vm.insert(p, np.ones(len(p)), c)
         return vm.points()
 
-    def write(self, out_dir: str | Path, prefix: str = "trajectory_lc", with_map: bool = True) -> dict:
-        """``{prefix}_tum.txt``, ``{prefix}_kitti.txt``, ``loops.json`` and
+    def write(
+        self, out_dir: str | Path, prefix: str = "trajectory_lc", with_map: bool = True, with_log: bool = True
+    ) -> dict:
+        """``{prefix}_tum.txt``, ``{prefix}_kitti.txt``, ``loops.json`` (with
+        the rejected pairs and every query's candidates when ``with_log``) and
         ``map_lc.ply`` (when point samples exist), each written atomically.
         Safe to call from the worker (``on_update``) while the stream runs."""
         import json
 
-        from .writers import TrajectoryWriter, write_ply
+        from .writers import write_ply, write_trajectory
 
         out = Path(out_dir)
         t, T = self.trajectory()
         tum, kit = out / f"{prefix}_tum.txt", out / f"{prefix}_kitti.txt"
-        tmp_t, tmp_k = tum.with_suffix(".txt.tmp"), kit.with_suffix(".txt.tmp")
-        with TrajectoryWriter(tmp_t, tmp_k) as w:
-            for k in range(len(t)):
-                w.write(T[k], t[k] if np.isfinite(t[k]) else float(k))
-        os.replace(tmp_t, tum)
-        os.replace(tmp_k, kit)
+        write_trajectory(tum, kit, np.where(np.isfinite(t), t, np.arange(len(t), dtype=float)), T)
         files = [tum.name, kit.name]
         pts, cols = self.map_points() if with_map else (np.empty((0, 3)), None)
         if len(pts):
@@ -933,8 +1081,9 @@ class LoopClosure:
             "config": asdict(self.cfg),
             "stats": self.summary(),
             "loops": [e.as_dict() for e in self.loops],
-            "rejected": self.rejected,
         }
+        if with_log:  # the per-query log is for the end of the run, not for every update
+            info.update(rejected=self.rejected, queries=self.queries)
         tmp = out / "loops.json.tmp"
         tmp.write_text(json.dumps(info, indent=2, default=float) + "\n")
         os.replace(tmp, out / "loops.json")
@@ -960,12 +1109,19 @@ class LoopClosure:
             return
         self._stop = True
         if not drain:
+            # a shutdown (Ctrl-C, SIGTERM): pending queries go, the job in hand
+            # stops at its next model step, a pose-graph solve is ended (the last
+            # optimised trajectory stands)
+            self._abort = True
             while True:
                 try:
                     self._jobs.get_nowait()
                     self._jobs.task_done()
                 except queue.Empty:
                     break
+            pool = self._pool
+            if pool is not None:
+                pool.kill()
         self._jobs.put(None)
         self._worker.join()
         if self._verifier is not None:

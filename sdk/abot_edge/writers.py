@@ -48,6 +48,25 @@ class TrajectoryWriter:
         self.close()
 
 
+def write_trajectory(tum: str | Path, kitti: str | Path | None, t: np.ndarray, T_world_cam: np.ndarray) -> None:
+    """A whole trajectory at once, in the formats ``TrajectoryWriter`` streams,
+    each file written under a temporary name and renamed (never half a file).
+    One write per file: cheap enough to redo after every loop closure."""
+    T = np.asarray(T_world_cam, dtype=np.float64)
+    tum_lines = ["# timestamp tx ty tz qx qy qz qw\n"]
+    for k in range(len(T)):
+        vals = (*T[k, :3, 3], *rot_to_quat_xyzw(T[k, :3, :3]))
+        tum_lines.append(f"{t[k]:.9f} " + " ".join(f"{v:.9g}" for v in vals) + "\n")
+    outs = [(Path(tum), "".join(tum_lines))]
+    if kitti is not None:
+        rows = T[:, :3, :4].reshape(-1, 12)
+        outs.append((Path(kitti), "".join(" ".join(f"{v:.9g}" for v in r) + "\n" for r in rows)))
+    for path, text in outs:
+        tmp = path.with_suffix(path.suffix + ".tmp")
+        tmp.write_text(text)
+        os.replace(tmp, path)
+
+
 def write_ply(path: str | Path, points: np.ndarray, colors: np.ndarray | None = None) -> Path:
     """Binary little-endian PLY (opens in CloudCompare, MeshLab, open3d)."""
     path = Path(path)

@@ -16,6 +16,8 @@ from abot_edge.loop import (  # noqa: E402
     LoopEdge,
     PlaceIndex,
     focal_from_points,
+    fundamental_inliers,
+    judge,
     optimise_pose_graph,
     pnp_on_points,
     points_on_rays,
@@ -43,8 +45,8 @@ def test_place_index_exclusion_whitening_and_sequence_score():
     # keyframe 35 shows place 5: the same place was seen at 5, 15, 25
     for last in (30, 20, 12):
         cands = idx.query(35, last)
-        assert cands and all(j <= last for j, _, _ in cands)  # the exclusion window is never searched
-        assert cands[0][0] % 10 == 5 and cands[0][1] > 0.8
+        assert cands and all(j <= last for j, *_ in cands)  # the exclusion window is never searched
+        assert cands[0][0] % 10 == 5 and cands[0][2] > 0.8  # (j, score, sequence score, single score)
         assert idx.seq_score(35, cands[0][0] - 1) < 0.3  # one keyframe off: other places
     # whitening removes the common direction: raw cosines are all ~1, whitened ones are not
     assert np.abs(idx.white[0] @ idx.white[1]) < 0.5
@@ -87,6 +89,57 @@ def test_pnp_on_true_depth_recovers_the_relative_pose():
     c = SimCamera("street", "drive", n_frames=10, width=224, height=126, seed=99).frame_with_gt(0)
     T_bad, info_bad = pnp_on_points(a["image"], c["image"], pts, a["depth"] > 0, f)
     assert T_bad is None or info_bad["inliers"] < LoopConfig().min_inliers
+
+
+# ------------------------------------------------------- the verifier's gates
+# a true 7-Scenes revisit as the verifier measured it (frames 543 and 300,
+# 0.23 m and 11 deg apart): every gate passes
+PASSING = {
+    "pnp_found": True,
+    "inliers_fwd": 34,
+    "inliers_bwd": 29,
+    "rot_disagree_deg": 3.07,
+    "trans_disagree_depth": 0.05,
+    "model_pnp_rot_deg": 9.27,
+    "ncc": 0.85,
+    "overlap": 0.93,
+}
+
+
+@pytest.mark.parametrize(
+    "change, reason",
+    [
+        ({"inliers_fwd": 7}, "too few PnP inliers"),  # a false pair's best forward count (measured)
+        ({"inliers_bwd": 0}, "too few PnP inliers"),
+        ({"pnp_found": False}, "too few PnP inliers"),
+        ({"rot_disagree_deg": 12.0}, "rotation disagreement"),
+        ({"trans_disagree_depth": 0.4}, "translation disagreement"),
+        ({"model_pnp_rot_deg": 150.0}, "model disagrees with PnP"),  # PnP found a mirror of the place
+        ({"ncc": 0.4}, "photometric"),  # false pairs: NCC <= 0.51 (measured)
+        ({"overlap": 0.1}, "overlap"),
+    ],
+)
+def test_each_gate_rejects_alone(change, reason):
+    """Each check of the verifier rejects a pair by itself: with that one
+    measurement out of bounds and all the others those of a true revisit,
+    the pair is rejected for that reason and no other."""
+    cfg = LoopConfig()
+    assert judge(PASSING, cfg) == []
+    assert judge({**PASSING, **change}, cfg) == [reason]
+
+
+def test_fundamental_precheck_separates_a_revisit_from_another_place():
+    """The cheap pre-check before the model runs: two views of one place
+    (a second pass of the loop scene) share many fundamental-matrix inliers,
+    two places do not."""
+    from abot_devices.sim import SimCamera
+
+    cam = SimCamera("loop", n_frames=300, width=224, height=126, seed=1_000_123)
+    same = fundamental_inliers(cam.frame_with_gt(291)["image"], cam.frame_with_gt(30)["image"])
+    other = fundamental_inliers(cam.frame_with_gt(291)["image"], cam.frame_with_gt(150)["image"])
+    cfg = LoopConfig()
+    assert same[1] >= 2 * cfg.min_f_inliers, same
+    assert other[1] < cfg.min_f_inliers, other
 
 
 # --------------------------------------------------------------- pose graph
@@ -211,6 +264,46 @@ def test_push_never_waits_for_the_worker_and_trajectory_follows_corrections(monk
         lc.close(drain=False)
 
 
+def test_shutdown_stops_the_verification_in_hand_within_one_model_step():
+    """close(drain=False) (Ctrl-C, SIGTERM): the pending queries are dropped
+    and the verification in hand stops at its next model step, so what a
+    shutdown waits for is bounded by one step, however many candidates and
+    windows the query had left."""
+    if not (DEFAULT / "manifest.json").is_file():
+        pytest.skip("no default model package")
+    import time
+
+    from abot_edge.loop import LoopVerifier
+
+    cfg = LoopConfig(kf_every=1, whiten_after=4, exclude_frames=4, seq_len=1, min_score=-1.0, min_f_inliers=0)
+    lc = LoopClosure(DEFAULT, cfg)
+    lc._verifier = LoopVerifier(DEFAULT, cfg, stop=lambda: lc._abort)
+    started, steps = threading.Event(), {"n": 0, "after_abort": 0}
+    step = lc._verifier.rec.step
+
+    def slow_step(*a, **k):
+        steps["n"] += 1
+        steps["after_abort"] += lc._abort
+        started.set()
+        time.sleep(0.05)
+        return step(*a, **k)
+
+    lc._verifier.rec.step = slow_step
+    rng = np.random.default_rng(2)
+    T = np.eye(4)
+    try:
+        for n in range(40):
+            T = T @ make_T(np.eye(3), np.r_[0, 0, 0.1])
+            lc.push(_result(n, T.copy(), rng))
+        assert started.wait(60), lc.stats
+    finally:
+        lc.close(drain=False)
+    # a verification is two windows of context + 1 steps; it stopped after at most one more
+    assert steps["after_abort"] <= 1 and steps["n"] < 2 * (cfg.context + 1), steps
+    assert lc.stats["jobs_stopped"] == 1 and lc.stats["accepted"] == 0 and lc.stats["worker_errors"] == 0
+    assert not lc._worker.is_alive()
+
+
 def test_keyframe_memory_stays_under_budget():
     if not (DEFAULT / "manifest.json").is_file():
         pytest.skip("no default model package")
@@ -274,31 +367,72 @@ def test_no_loop_on_a_sequence_that_never_revisits():
     assert r["backend"]["accepted"] == 0 and r["lc"]["ate_rmse"] == pytest.approx(r["raw"]["ate_rmse"])
 
 
-def test_run_loop_closure_cli_writes_corrected_outputs(tmp_path):
-    if not (DEFAULT / "manifest.json").is_file():
-        pytest.skip("no default model package")
+def _true_revisit(T_gt, i, j, T_j_i, max_dist=3.0, max_rot_err_deg=5.0):
+    """Frames i and j within ``max_dist`` of each other in truth (the loop
+    scene is ~25 m across; a frame may see the place from a few metres
+    further along the same path), and the loop's rotation within
+    ``max_rot_err_deg`` of the true relative rotation."""
+    true = inv_T(T_gt[j]) @ T_gt[i]
+    dist = float(np.linalg.norm(T_gt[i][:3, 3] - T_gt[j][:3, 3]))
+    return dist < max_dist and rot_deg(np.asarray(T_j_i)[:3, :3].T @ true[:3, :3]) < max_rot_err_deg
+
+
+def _run_with_loops(tmp_path, src, *extra):
     import json
 
     from abot_edge.cli import main
-    from abot_edge.trajectory import read_tum
 
     out = tmp_path / "run"
-    # 400 frames (the loop scene's default is 300): the second orbit's first 100
-    # frames give the retrieval more than one chance (at 300 an earlier default
-    # proposed one candidate only, which failed the photometric check).
-    src = "sim:loop?frames=400"
-    argv = ["run", src, "--model", str(DEFAULT), "--out", str(out), "--loop-closure", "--threads", "2"]
+    argv = ["run", src, "--model", str(DEFAULT), "--out", str(out), "--loop-closure", "--threads", "2", *extra]
     assert main(argv) == 0
-    s = json.loads((out / "summary.json").read_text())
+    return out, json.loads((out / "summary.json").read_text()), json.loads((out / "loops.json").read_text())
+
+
+def test_run_loop_closure_cli_writes_corrected_outputs(tmp_path):
+    """The README's example at the loop scene's default length (300 frames:
+    the second pass starts at frame ~264): loops found, every one a true
+    revisit, the loop-closed ATE at least 30% lower."""
+    if not (DEFAULT / "manifest.json").is_file():
+        pytest.skip("no default model package")
+    from abot_edge.trajectory import read_tum
+
+    out, s, info = _run_with_loops(tmp_path, "sim:loop")
     lc = s["loop_closure"]
     assert lc["keyframes"] > 50 and lc["accepted"] >= 1 and lc["worker_errors"] == 0
     t_raw, T_raw = read_tum(out / "trajectory_tum.txt")
     t_lc, T_lc = read_tum(out / "trajectory_lc_tum.txt")
     np.testing.assert_array_equal(t_raw, t_lc)
-    assert len(np.loadtxt(out / "trajectory_lc_kitti.txt")) == len(t_raw)
-    assert np.abs(T_lc[-1][:3, 3] - T_raw[-1][:3, 3]).max() > 1e-3  # the loop moved the end of the trajectory
-    info = json.loads((out / "loops.json").read_text())
+    assert len(np.loadtxt(out / "trajectory_lc_kitti.txt")) == len(t_raw) == 300
     assert len(info["loops"]) == lc["accepted"] and all(not e["checks"]["reasons"] for e in info["loops"])
+    _, T_gt = read_tum(out / "groundtruth_tum.txt")
+    for e in info["loops"]:
+        assert _true_revisit(T_gt, e["frame_i"], e["frame_j"], e["T_j_i"]), e
+    # every query is logged with what became of each candidate
+    assert len(info["queries"]) == lc["queries"]
+    results = [c["result"] for q in info["queries"] for c in q["candidates"]]
+    assert results.count("accepted") == lc["accepted"]
     assert (out / "map_lc.ply").read_bytes().startswith(b"ply\n")
     ev = s["eval"]
-    assert ev["model_loop_closed"]["ate_rmse"] < ev["model"]["ate_rmse"]
+    assert ev["model_loop_closed"]["ate_rmse"] <= 0.7 * ev["model"]["ate_rmse"], ev
+
+
+def test_loop_closure_on_real_footage_that_revisits(tmp_path, shared_dir):
+    """7-Scenes (real, handheld): the frames 150-700 excerpt passes twice by
+    two places (frames ~490-560 see again what ~290-340 saw, ~600-680 what
+    ~160-210 saw): loops found, every one true against the ground truth, the
+    loop-closed ATE lower."""
+    scenes = shared_dir / "data" / "real" / "sevenscenes"
+    if not scenes.is_dir():
+        pytest.skip(f"{scenes} not here (the real excerpts sit beside the repository, in ../shared)")
+    if not (DEFAULT / "manifest.json").is_file():
+        pytest.skip("no default model package")
+    from abot_edge.trajectory import read_tum
+
+    out, s, info = _run_with_loops(tmp_path, f"{scenes}@150:700")
+    _, T_gt = read_tum(out / "groundtruth_tum.txt")
+    assert s["loop_closure"]["accepted"] >= 1
+    for e in info["loops"]:
+        # frame indices in the run are those of the excerpt
+        assert _true_revisit(T_gt, e["frame_i"], e["frame_j"], e["T_j_i"], max_dist=0.5), e
+    ev = s["eval"]
+    assert ev["model_loop_closed"]["ate_rmse"] < 0.9 * ev["model"]["ate_rmse"], ev
