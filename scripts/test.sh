@@ -4,7 +4,9 @@
 set -uo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 source scripts/env.sh || exit 1
-.venv/bin/python -m ruff check sdk devices export tests || exit 1
+.venv/bin/python -m ruff check sdk sim devices eval export cli tests || exit 1
+# the layers (pyproject.toml [tool.importlinter]): cli > export > eval > devices > sim > edge, no cycles
+.venv/bin/lint-imports --no-cache || exit 1
 .venv/bin/python -m pytest -q -p no:cacheprovider "$@"
 rc=$?
 if [ "$rc" -eq 5 ]; then echo "abot-edge: pytest collected no tests - failing" >&2; exit 1; fi

@@ -29,7 +29,7 @@ def tiny_package(tmp_path_factory) -> Path:
 
 @pytest.fixture
 def frames():
-    from abot_edge.bench import make_frames
+    from abot_eval.bench import make_frames
 
     return make_frames(40, 150, 260, seed=3)
 

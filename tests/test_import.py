@@ -4,7 +4,7 @@ import sys
 
 def test_import_abot_edge_pulls_no_heavy_deps():
     code = (
-        "import sys, abot_edge, abot_edge.cli, abot_devices;"
+        "import sys, abot_edge, abot_cli, abot_devices;"
         "bad = [m for m in ('torch', 'depthai', 'serial', 'abot_export') if m in sys.modules];"
         "print(','.join(bad))"
     )
@@ -13,7 +13,7 @@ def test_import_abot_edge_pulls_no_heavy_deps():
 
 
 def test_cli_help_lists_commands():
-    out = subprocess.run([sys.executable, "-m", "abot_edge.cli", "--help"], capture_output=True, text=True, check=True)
+    out = subprocess.run([sys.executable, "-m", "abot_cli", "--help"], capture_output=True, text=True, check=True)
     for cmd in ("run", "export", "verify", "model-info", "demo"):
         assert cmd in out.stdout
 
@@ -22,7 +22,7 @@ def test_model_info_cli_runs():
     import json
 
     out = subprocess.run(
-        [sys.executable, "-m", "abot_edge.cli", "model-info", "--config", "tiny"],
+        [sys.executable, "-m", "abot_cli", "model-info", "--config", "tiny"],
         capture_output=True,
         text=True,
         check=True,
@@ -38,7 +38,7 @@ def test_train_cli_bounded(tmp_path):
         [
             sys.executable,
             "-m",
-            "abot_edge.cli",
+            "abot_cli",
             "train",
             "--config",
             "tiny",

@@ -1,6 +1,7 @@
 """Camera and robot-link adapters on the SDK's source protocol."""
 
-from .base import Frame, FrameSource
+from abot_edge.source import Frame, FrameSource
+
 from .datasets import LAYOUTS, PosedLayout, open_layout
 from .opencv_source import FolderSource, OpenCVSource, open_source
 

@@ -20,8 +20,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 from abot_edge.errors import SourceError
-
-from .base import Frame, FrameSource
+from abot_edge.source import Frame, FrameSource
 
 log = logging.getLogger(__name__)
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")

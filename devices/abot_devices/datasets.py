@@ -20,8 +20,7 @@ import cv2
 import numpy as np
 from abot_edge.errors import SourceError
 from abot_edge.se3 import make_T, quat_xyzw_to_rot
-
-from .base import Frame, FrameSource
+from abot_edge.source import Frame, FrameSource
 
 log = logging.getLogger(__name__)
 LAYOUTS = ("sevenscenes", "tartanair", "euroc", "kitti", "tum")

@@ -16,8 +16,7 @@ import time
 import cv2
 import numpy as np
 from abot_edge.errors import SourceError
-
-from .base import Frame, FrameSource
+from abot_edge.source import Frame, FrameSource
 
 log = logging.getLogger(__name__)
 

@@ -9,8 +9,8 @@ from pathlib import Path
 
 import cv2
 from abot_edge.errors import SourceError
+from abot_edge.source import Frame, FrameSource
 
-from .base import Frame, FrameSource
 from .datasets import imread_rgb
 
 log = logging.getLogger(__name__)
@@ -144,7 +144,7 @@ def open_source(spec: str, layout: str | None = None, topic: str | None = None) 
     if re.match(r"^(rtsp|rtmp|http|https)://", spec):
         return OpenCVSource(spec, live=True)
     if spec == "sim" or spec.startswith("sim:"):
-        from .sim import parse_sim_spec
+        from abot_sim import parse_sim_spec
 
         try:
             return parse_sim_spec(spec)

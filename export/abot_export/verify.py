@@ -34,7 +34,7 @@ def verify_package(
     model_dir, frames: int = 36, checkpoint: str | None = None, provider: str = "cpu", seed: int = 0
 ) -> dict:
     from abot_edge import StreamingReconstructor
-    from abot_edge.bench import make_frames
+    from abot_eval.bench import make_frames
 
     rec = StreamingReconstructor(model_dir, provider=provider)
     pkg = rec.package

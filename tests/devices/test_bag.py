@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 pytest.importorskip("rosbags")
+from abot_cli import main  # noqa: E402
 from abot_devices import open_source  # noqa: E402
 from abot_devices.bag import BagSource, image_from_msg, list_topics  # noqa: E402
 from abot_edge import SourceError  # noqa: E402
-from abot_edge.cli import main  # noqa: E402
 from rosbags.rosbag1 import Writer as Writer1  # noqa: E402
 from rosbags.rosbag2 import StoragePlugin  # noqa: E402
 from rosbags.rosbag2 import Writer as Writer2  # noqa: E402
@@ -24,7 +24,7 @@ T0 = 1_700_000_000_000_000_000
 
 @pytest.fixture(scope="module")
 def frames():
-    from abot_devices.sim import SimCamera
+    from abot_sim import SimCamera
 
     cam = SimCamera("room", "handheld", n_frames=N, width=96, height=64, seed=3, fps=15.0)
     return [f.image for f in cam], cam.K

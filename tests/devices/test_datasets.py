@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from abot_devices import open_source
 from abot_devices.datasets import KITTI, NED_TO_CV, TUMRGBD, EuRoC, SevenScenes, TartanAir, detect_layout, open_layout
-from abot_devices.sim import SimCamera
 from abot_edge import SourceError
 from abot_edge.se3 import inv_T, rot_to_quat_xyzw, so3_log
+from abot_sim import SimCamera
 
 N = 6
 
@@ -251,7 +251,7 @@ def test_tum_association_depth_scale_and_quaternion_order(tmp_path, cam, rendere
 
 
 def test_run_on_a_dataset_writes_ground_truth_and_eval(tiny_package, tmp_path, cam, rendered):
-    from abot_edge.cli import main
+    from abot_cli import main
 
     root = write_sevenscenes(tmp_path / "s", cam, rendered, lost=(4,))
     out = tmp_path / "out"

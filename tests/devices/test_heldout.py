@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
-from abot_devices.heldout import HELDOUT_SEED_BASE, classical_vo, conf_ranking, constant_velocity, heldout_table
-from abot_devices.sim import SimCamera
-from abot_edge.metrics import evaluate
+from abot_eval.heldout import HELDOUT_SEED_BASE, classical_vo, conf_ranking, constant_velocity, heldout_table
+from abot_eval.metrics import evaluate
+from abot_sim import SimCamera
 
 
 def test_heldout_table_structure(tiny_package):
@@ -66,7 +66,7 @@ def test_classical_vo_tracks_a_turning_walk():
 
 
 def test_pose_response_tells_a_constant_output_from_a_live_one():
-    from abot_devices.heldout import pose_response
+    from abot_eval.heldout import pose_response
 
     cam = SimCamera("room", "handheld", n_frames=40, seed=HELDOUT_SEED_BASE + 3)
     T = cam.poses
@@ -77,7 +77,7 @@ def test_pose_response_tells_a_constant_output_from_a_live_one():
 
 
 def test_step_response_tells_a_measured_step_from_a_speed_prior():
-    from abot_devices.heldout import pose_response, step_response
+    from abot_eval.heldout import pose_response, step_response
 
     true = np.concatenate([np.linspace(0.5, 0.0, 20), np.zeros(5), np.linspace(0.0, 0.8, 25)])
     rng = np.random.default_rng(1)
@@ -96,8 +96,8 @@ def test_step_response_tells_a_measured_step_from_a_speed_prior():
 
 
 def test_rpe_t_parts_split_direction_from_length_error():
-    from abot_devices.heldout import rpe_t_parts
     from abot_edge.se3 import relative_steps
+    from abot_eval.heldout import rpe_t_parts
 
     cam = SimCamera("room", "handheld", n_frames=40, seed=HELDOUT_SEED_BASE + 5)
     T, t = cam.poses, cam.times

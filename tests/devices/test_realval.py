@@ -5,15 +5,15 @@ import shutil
 
 import numpy as np
 import pytest
-from abot_devices.realval import targets, wander
-from abot_edge.cli import main
+from abot_cli import main
 from abot_edge.package import load_package, metric_check_from
+from abot_eval.realval import targets, wander
 from test_datasets import write_sevenscenes
 
 
 @pytest.fixture(scope="module")
 def recordings(tmp_path_factory):
-    from abot_devices.sim import SimCamera
+    from abot_sim import SimCamera
 
     root = tmp_path_factory.mktemp("rec")
     cam = SimCamera("room", "handheld", n_frames=10, width=96, height=72, seed=12, fps=30.0)

@@ -2,9 +2,9 @@ import cv2
 import numpy as np
 import pytest
 from abot_devices import open_source
-from abot_devices.sim import SCENES, SimCamera
 from abot_edge.errors import SourceError
 from abot_edge.se3 import inv_T, make_T, so3_exp
+from abot_sim import SCENES, SimCamera
 
 
 def warp_error(cam, a, b, T_a_b=None):
@@ -88,7 +88,7 @@ def test_real_trajectories_ship_with_the_package(shared_dir):
     """The recorded trajectories are read from the package's own data (a
     user's clone has no ../shared); where ../shared is there, they are the
     same files."""
-    from abot_devices.sim import REAL, TRAJECTORY_DIR
+    from abot_sim import REAL, TRAJECTORY_DIR
 
     assert (TRAJECTORY_DIR / "LICENSE.md").is_file()
     for name, _ in REAL.values():
@@ -108,7 +108,7 @@ def test_real_trajectories_ship_with_the_package(shared_dir):
 
 
 def test_real_trajectory_stretches_and_the_held_out_one_stays_out():
-    from abot_devices.heldout import HELDOUT
+    from abot_eval.heldout import HELDOUT
     from abot_export.train.data import MIXES
 
     def pos(traj, seed):
@@ -132,7 +132,7 @@ def test_a_drive_never_looks_past_the_edge_of_the_world(n, fps, seed):
     """A drive stays on its street and inside the city (which grows for long
     drives): every frame sees scene structure ahead, not the void beyond the
     world's edge (the held-out drives used to spend their last seconds there)."""
-    from abot_devices.sim import VIEW_AHEAD
+    from abot_sim import VIEW_AHEAD
 
     cam = SimCamera("street", "drive", n_frames=n, fps=fps, seed=seed, width=112, height=63)
     p = cam.poses[:, :2, 3]
@@ -148,8 +148,8 @@ def test_varied_drives_brake_stop_and_pull_away_within_a_cars_acceleration():
     """``drive-varied``: the speed changes and stops (a constant-speed drive
     lets a model learn a street's speed as a prior); never faster than a car
     brakes or pulls away, and it stays on its street inside the city."""
-    from abot_devices.sim import VIEW_AHEAD
     from abot_export.train.data import MIXES
+    from abot_sim import VIEW_AHEAD
 
     stopped, spread = 0, []
     for seed in range(6):

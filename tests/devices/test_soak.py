@@ -7,8 +7,8 @@ import pytest
 pytest.importorskip("serial")
 
 from abot_devices.serial_link import Decoder, SerialOdometrySink  # noqa: E402
-from abot_devices.sim import SimCamera  # noqa: E402
 from abot_edge import StreamingReconstructor  # noqa: E402
+from abot_sim import SimCamera  # noqa: E402
 
 
 @pytest.mark.slow

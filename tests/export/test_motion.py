@@ -184,7 +184,7 @@ def test_stage_p_cli_draws_the_mix_it_is_given(tmp_path, monkeypatch):
     (e.g. varied-speed drives for the street flow), at the given rate
     and strides."""
     import abot_export.train.motion as motion
-    from abot_edge.cli import main
+    from abot_cli import main
     from abot_export.train.data import MIXES
 
     seen = {}

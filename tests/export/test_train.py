@@ -289,7 +289,7 @@ def test_two_process_ddp_equals_single_process_doubled_batch(tmp_path, clips):
 
 
 def test_training_checkpoint_exports_and_verifies(tmp_path, clips):
-    from abot_edge.cli import main
+    from abot_cli import main
 
     tr = Trainer(build_model(CFG, seed=0), TrainConfig(stage="II", steps=5, lr=1e-3, warmup=1), tmp_path / "t")
     tr.train_step([clips[0]])
@@ -306,7 +306,7 @@ def test_training_checkpoint_exports_and_verifies(tmp_path, clips):
 
 
 def test_stage_one_checkpoint_exports_without_its_untrained_refiner(tmp_path, clips):
-    from abot_edge.cli import main
+    from abot_cli import main
 
     tr = Trainer(build_model(CFG, seed=0), TrainConfig(stage="I", steps=5, lr=1e-3, warmup=1), tmp_path / "t")
     tr.train_step([clips[0]])
@@ -427,7 +427,7 @@ def test_train_cli_grows_a_scale_refiner_and_trains_it_alone(tmp_path, monkeypat
     refiner alone on the mix with recorded and varied-speed trajectories; a
     refiner-only stage I is a clear error."""
     import abot_export.train.trainer as trainer
-    from abot_edge.cli import main
+    from abot_cli import main
     from abot_export.checkpoint import save_checkpoint
     from abot_export.train.data import MIXES
 
@@ -456,7 +456,7 @@ def test_train_cli_grows_a_scale_refiner_and_trains_it_alone(tmp_path, monkeypat
 def _sevenscenes_folder(root, n=14):
     """A 7-Scenes folder (colour, depth in mm, poses) rendered at 4:3, 320x240."""
     import cv2
-    from abot_devices.sim import SimCamera
+    from abot_sim import SimCamera
 
     cam = SimCamera("room", "handheld", n_frames=n, width=80, height=60, seed=5, fps=30.0)
     root.mkdir(parents=True)
@@ -544,7 +544,7 @@ def test_sim_field_of_view_is_drawn_per_sequence_from_its_seed():
 
 def test_train_cli_mixes_real_recordings(tmp_path, monkeypatch, capsys):
     import abot_export.train.trainer as trainer
-    from abot_edge.cli import main
+    from abot_cli import main
     from abot_export.checkpoint import save_checkpoint
     from abot_export.train.real import Mixed
 
@@ -566,7 +566,7 @@ def test_train_cli_mixes_real_recordings(tmp_path, monkeypatch, capsys):
 
 
 def test_blend_interpolates_weights_and_refuses_other_configs(tmp_path, capsys):
-    from abot_edge.cli import main
+    from abot_cli import main
     from abot_export.checkpoint import load_checkpoint, save_checkpoint
 
     a, b = build_model(CFG, seed=0), build_model(CFG, seed=1)

@@ -1,5 +1,5 @@
 import pytest
-from abot_edge.bench import run_bench
+from abot_eval.bench import run_bench
 
 FIELDS = (
     "fps",
@@ -16,7 +16,11 @@ FIELDS = (
 
 
 def test_bench_small_has_every_field(tiny_package):
-    r = run_bench(tiny_package, frames=30, warmup=8, torch_frames=6, checkpoints=5)
+    from abot_edge.package import load_package
+    from abot_export.verify import reference_for
+
+    ref = reference_for(load_package(tiny_package))
+    r = run_bench(tiny_package, frames=30, warmup=8, torch_frames=6, checkpoints=5, reference=ref)
     for k in FIELDS:
         assert r[k] is not None, k
     assert set(r["ms_per_frame"]) >= {"total", "encoder", "decoder_step", "dense_head", "refiner"}
@@ -29,7 +33,7 @@ def test_bench_small_has_every_field(tiny_package):
 @pytest.mark.slow
 def test_memory_flat_over_5000_frames_pose_only(tiny_package):
     """RSS and Python heap between frame 200 and frame 5,000 grow < 5 MB."""
-    r = run_bench(tiny_package, frames=5000, pose_only=True, heap=True, checkpoints=25, with_torch=False)
+    r = run_bench(tiny_package, frames=5000, pose_only=True, heap=True, checkpoints=25)
     at = r["memory_checkpoints"]
     i200 = at.index(200)
     rss, heap = r["memory_mb_along_stream"], r["python_heap_mb_along_stream"]
@@ -40,7 +44,7 @@ def test_memory_flat_over_5000_frames_pose_only(tiny_package):
 def test_bench_with_track_refinement_times_the_tracks(tiny_package):
     """Pose-only with tracks still runs the dense head (the depth), and the
     per-frame total covers every stage timed."""
-    r = run_bench(tiny_package, frames=12, warmup=4, pose_only=True, with_torch=False, track_refine="rotation")
+    r = run_bench(tiny_package, frames=12, warmup=4, pose_only=True, track_refine="rotation")
     ms = r["ms_per_frame"]
     assert r["track_refine"] == "rotation" and {"dense_head", "tracks"} <= set(ms)
     assert ms["total"] >= sum(v for k, v in ms.items() if k != "total")
@@ -50,7 +54,7 @@ def test_pipeline_bench_reports_every_stage_of_runs_pipeline(tiny_package, tmp_p
     """``bench --pipeline``: the stages add up to the frame time measured in
     the same run, the step's parts include the tracks (run's default), and
     the trajectory and map it kept are real."""
-    from abot_edge.bench import PIPELINE_STAGES, run_pipeline_bench
+    from abot_eval.bench import PIPELINE_STAGES, run_pipeline_bench
 
     r = run_pipeline_bench(tiny_package, frames=12, warmup=3, out_dir=tmp_path)
     ms = r["ms_per_frame"]

@@ -8,7 +8,7 @@ import time
 import cv2
 import numpy as np
 import pytest
-from abot_edge.cli import main
+from abot_cli import main
 from abot_edge.writers import read_tum
 
 
@@ -138,7 +138,7 @@ def test_sigterm_mid_run_leaves_valid_files(tiny_package, tmp_path, frames):
         cv2.imwrite(str(src / f"{i}.png"), frames[i % len(frames)])
     out = tmp_path / "run"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "abot_edge.cli", "run", str(src), "--model", str(tiny_package), "--out", str(out)],
+        [sys.executable, "-m", "abot_cli", "run", str(src), "--model", str(tiny_package), "--out", str(out)],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         env={**os.environ, "PYTHONUNBUFFERED": "1"},

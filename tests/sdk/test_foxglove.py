@@ -10,7 +10,7 @@ import pytest
 
 pytest.importorskip("foxglove")
 mcap_reader = pytest.importorskip("mcap.reader")
-from abot_edge.cli import main  # noqa: E402
+from abot_cli import main  # noqa: E402
 from abot_edge.foxglove_sink import FoxgloveSink, parse_host_port  # noqa: E402
 from abot_edge.reconstructor import FrameResult  # noqa: E402
 from abot_edge.se3 import quat_xyzw_to_rot  # noqa: E402

@@ -71,7 +71,7 @@ def test_pnp_on_true_depth_recovers_the_relative_pose():
     step at 224x126): the rotation to < 0.5 deg every time; the translation's
     error spreads with the view (2-26% of the step, measured), so its median
     is held to 12%."""
-    from abot_devices.sim import SimCamera
+    from abot_sim import SimCamera
 
     errs = []
     for seed in range(3, 9):
@@ -132,7 +132,7 @@ def test_fundamental_precheck_separates_a_revisit_from_another_place():
     """The cheap pre-check before the model runs: two views of one place
     (a second pass of the loop scene) share many fundamental-matrix inliers,
     two places do not."""
-    from abot_devices.sim import SimCamera
+    from abot_sim import SimCamera
 
     cam = SimCamera("loop", n_frames=300, width=224, height=126, seed=1_000_123)
     same = fundamental_inliers(cam.frame_with_gt(291)["image"], cam.frame_with_gt(30)["image"])
@@ -340,7 +340,7 @@ def test_push_needs_descriptor_and_image():
 def noisy_loop_run():
     if not (DEFAULT / "manifest.json").is_file():
         pytest.skip("no default model package")
-    from abot_devices.loop_eval import run_loop_sequence
+    from abot_eval.loop_eval import run_loop_sequence
 
     return run_loop_sequence(DEFAULT, "loop", None, 400, odometry="noisy", inject_wrong=True)
 
@@ -360,7 +360,7 @@ def test_an_injected_wrong_candidate_is_rejected(noisy_loop_run):
 def test_no_loop_on_a_sequence_that_never_revisits():
     if not (DEFAULT / "manifest.json").is_file():
         pytest.skip("no default model package")
-    from abot_devices.loop_eval import run_loop_sequence
+    from abot_eval.loop_eval import run_loop_sequence
 
     r = run_loop_sequence(DEFAULT, "street", "drive", 300, seed=1_000_007, odometry="noisy")
     assert r["revisits"] == 0
@@ -380,7 +380,7 @@ def _true_revisit(T_gt, i, j, T_j_i, max_dist=3.0, max_rot_err_deg=5.0):
 def _run_with_loops(tmp_path, src, *extra):
     import json
 
-    from abot_edge.cli import main
+    from abot_cli import main
 
     out = tmp_path / "run"
     argv = ["run", src, "--model", str(DEFAULT), "--out", str(out), "--loop-closure", "--threads", "2", *extra]
@@ -433,6 +433,8 @@ def test_loop_closure_on_real_footage_that_revisits(tmp_path, shared_dir):
     assert s["loop_closure"]["accepted"] >= 1
     for e in info["loops"]:
         # frame indices in the run are those of the excerpt
-        assert _true_revisit(T_gt, e["frame_i"], e["frame_j"], e["T_j_i"], max_dist=0.5), e
+        # (accepted loops on the whole recording: 0.19-0.37 m apart, rotation 1.1-6.6 deg off the truth;
+        # false pairs are 12-84 deg off: measured)
+        assert _true_revisit(T_gt, e["frame_i"], e["frame_j"], e["T_j_i"], max_dist=0.5, max_rot_err_deg=8.0), e
     ev = s["eval"]
     assert ev["model_loop_closed"]["ate_rmse"] < 0.9 * ev["model"]["ate_rmse"], ev

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
-from abot_edge.metrics import associate, ate, evaluate, rpe, umeyama
 from abot_edge.se3 import make_T, so3_exp
 from abot_edge.trajectory import read_trajectory
+from abot_eval.metrics import associate, ate, evaluate, rpe, umeyama
 
 
 def _traj(rng, n=200):

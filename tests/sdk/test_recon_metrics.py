@@ -3,8 +3,8 @@ import pytest
 
 pytest.importorskip("trimesh")
 
-from abot_edge.recon_metrics import recon_metrics  # noqa: E402
 from abot_edge.se3 import so3_exp  # noqa: E402
+from abot_eval.recon_metrics import recon_metrics  # noqa: E402
 
 
 def _surface(rng, n=20000):

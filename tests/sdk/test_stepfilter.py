@@ -4,10 +4,10 @@ import math
 
 import numpy as np
 import pytest
-from abot_devices.sim import SimCamera
+from abot_cli import main
 from abot_edge import StreamingReconstructor
-from abot_edge.cli import main
 from abot_edge.stepfilter import StepLengthFilter
+from abot_sim import SimCamera
 
 
 def test_filter_keeps_a_steady_speed_and_ignores_a_dropped_frame():

@@ -3,10 +3,10 @@
 import cv2
 import numpy as np
 import pytest
-from abot_devices.sim import SimCamera
 from abot_edge import StreamingReconstructor
 from abot_edge.se3 import inv_T, make_T, so3_exp, so3_log
 from abot_edge.tracks import TrackConfig, klt_tracks, refine_step, to_gray_u8
+from abot_sim import SimCamera
 
 
 def rot_deg(R):

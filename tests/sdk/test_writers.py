@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 from abot_edge.mapping import VoxelMap
 from abot_edge.se3 import make_T, so3_exp
-from abot_edge.writers import TrajectoryWriter, read_tum, write_ply
+from abot_edge.writers import TrajectoryWriter, read_tum, write_ply, write_trajectory
 
 
 def test_tum_and_kitti_round_trip(tmp_path, rng):
@@ -15,6 +15,18 @@ def test_tum_and_kitti_round_trip(tmp_path, rng):
     np.testing.assert_allclose(got, np.stack(poses), atol=1e-7)
     k = np.loadtxt(tmp_path / "k.txt").reshape(-1, 3, 4)
     np.testing.assert_allclose(k, np.stack(poses)[:, :3, :4], atol=1e-7)
+
+
+def test_whole_trajectory_writes_the_same_files_as_the_streaming_writer(tmp_path, rng):
+    poses = np.stack([make_T(so3_exp(rng.normal(size=3)), rng.normal(size=3)) for _ in range(10)])
+    t = 100.0 + np.arange(10) / 30
+    with TrajectoryWriter(tmp_path / "t.txt", tmp_path / "k.txt") as w:
+        for i in range(10):
+            w.write(poses[i], t[i])
+    write_trajectory(tmp_path / "t2.txt", tmp_path / "k2.txt", t, poses)
+    assert (tmp_path / "t2.txt").read_text() == (tmp_path / "t.txt").read_text()
+    assert (tmp_path / "k2.txt").read_text() == (tmp_path / "k.txt").read_text()
+    assert not list(tmp_path.glob("*.tmp"))
 
 
 def test_lines_are_on_disk_before_close(tmp_path):

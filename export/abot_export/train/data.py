@@ -101,7 +101,7 @@ class SimSequence:
         fps: float = 15.0,
         fov_deg: float = 70.0,
     ):
-        from abot_devices.sim import SimCamera
+        from abot_sim import SimCamera
 
         self.cam = SimCamera(
             scene, trajectory, n_frames=n_frames, fps=fps, width=width, height=height, seed=seed, fov_deg=fov_deg

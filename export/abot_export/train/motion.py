@@ -35,7 +35,7 @@ from ..checkpoint import load_checkpoint, save_checkpoint
 from ..geometry import so3_log
 from ..model import ABotRecon
 from .losses import gt_pairs
-from .trainer import fresh_dir, load_optim_files, lr_at, optim_files, swap_in
+from .state import fresh_dir, load_optim_files, lr_at, optim_files, swap_in
 
 log = logging.getLogger(__name__)
 

@@ -16,8 +16,7 @@ import os
 import time
 
 import numpy as np
-
-from .reconstructor import StreamingReconstructor
+from abot_edge.reconstructor import StreamingReconstructor
 
 
 def rss_mb() -> float:
@@ -56,20 +55,13 @@ def make_frames(n: int, H: int, W: int, seed: int = 0) -> np.ndarray:
     return out
 
 
-def _torch_rates(model_dir, frames: np.ndarray, threads: int | None, K: int, checkpoint: str | None = None) -> dict:
-    try:
-        import torch
-        from abot_export.verify import reference_for
-    except ImportError:
-        return {"torch_fps": None, "nocache_fps": None, "torch_note": "torch / export extra not installed"}
-    from .package import load_package
+def _torch_rates(model, frames: np.ndarray, threads: int | None, K: int) -> dict:
+    """The PyTorch reference ``model`` (``abot_export.verify.reference_for``)
+    stepped with its own cache, and re-run on the whole window every frame."""
+    import torch
 
     if threads:
         torch.set_num_threads(threads)
-    try:
-        model = reference_for(load_package(model_dir), checkpoint)
-    except ValueError as e:  # a checkpoint package without --checkpoint: no reference to time
-        return {"torch_fps": None, "nocache_fps": None, "torch_note": str(e)}
     x = torch.from_numpy(frames).permute(0, 3, 1, 2).float().div(255)  # [N, 3, H, W]
     n = len(x)
     with torch.no_grad():
@@ -99,8 +91,7 @@ def run_bench(
     torch_frames: int = 100,
     heap: bool = False,
     checkpoints: int = 10,
-    with_torch: bool = True,
-    checkpoint: str | None = None,
+    reference=None,
     track_refine: str | None = None,
 ) -> dict:
     rec = StreamingReconstructor(
@@ -157,8 +148,10 @@ def run_bench(
     if heap:
         out["python_heap_mb_along_stream"] = heap_mb
     rec.close()
-    if with_torch:
-        tr = _torch_rates(model_dir, data[warmup : warmup + min(torch_frames, frames)], threads, pkg.window, checkpoint)
+    if isinstance(reference, str):  # why there is no reference to time (said by the caller)
+        out["torch_note"] = reference
+    elif reference is not None:
+        tr = _torch_rates(reference, data[warmup : warmup + min(torch_frames, frames)], threads, pkg.window)
         out.update(tr)
         if tr.get("torch_fps"):
             out["speedup_vs_torch"] = fps / tr["torch_fps"]
@@ -190,8 +183,8 @@ def run_pipeline_bench(
     import tempfile
     from pathlib import Path
 
-    from .mapping import VoxelMap
-    from .writers import TrajectoryWriter
+    from abot_edge.mapping import VoxelMap
+    from abot_edge.writers import TrajectoryWriter
 
     rec = StreamingReconstructor(
         model_dir, provider=provider, threads=threads, track_refine="direction", step_smooth_s="auto"

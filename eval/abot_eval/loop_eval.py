@@ -16,10 +16,9 @@ import time
 import numpy as np
 from abot_edge import StreamingReconstructor
 from abot_edge.loop import LoopClosure, LoopConfig
-from abot_edge.metrics import evaluate
 from abot_edge.se3 import PoseChain, make_T, relative_steps, so3_exp
-
-from .sim import SimCamera
+from abot_eval.metrics import evaluate
+from abot_sim import SimCamera
 
 NOISE = {"yaw_deg": 0.25, "scale": 0.002, "rot_sigma_deg": 0.05, "trans_sigma": 0.02}
 
@@ -161,4 +160,140 @@ def inject_wrong_candidate(lc: LoopClosure, T_gt: np.ndarray, min_distance: floa
         "true_distance_m": float(d[j]),
         "accepted": edge is not None,
         "checks": lc.rejected[-1]["checks"] if len(lc.rejected) > n_rej else (edge.checks if edge else None),
+    }
+
+
+def measure_checks(
+    model_dir,
+    source: str,
+    exclude: int = 90,
+    radius: float = 2.0,
+    angle_deg: float = 30.0,
+    false_share: float = 0.1,
+    max_pairs: int = 80,
+    seed: int = 0,
+    threads: int | None = None,
+) -> dict:
+    """What the verifier's checks measure on true and false revisits of a
+    source with ground truth (``sim:...`` or a dataset layout): the figures
+    ``LoopConfig``'s thresholds are set from, to be re-measured for another
+    model. The stream runs as ``run`` runs it (tracks and the step filter);
+    each keyframe more than ``exclude`` frames after a place it comes back to
+    (within ``radius`` metres and ``angle_deg``) is paired with the nearest
+    such keyframe (a true revisit), and ``false_share`` of the keyframes with
+    a random keyframe at least 3 ``radius`` or 60 degrees away (a false one).
+    -> ``{"true": {check: percentiles}, "false": {...}, "pairs": [...]}``."""
+    from abot_devices import open_source
+    from abot_edge.loop import LoopVerifier, _median_depth, fundamental_inliers
+    from abot_edge.se3 import inv_T, so3_log
+
+    cfg = LoopConfig()
+    rec = StreamingReconstructor(
+        model_dir, threads=threads, keep_image=True, track_refine="direction", step_smooth_s="auto"
+    )
+    imgs, depth, T_gt, steps = [], [], [], []
+    with open_source(source) as src:
+        for fr in src:
+            gt = src.gt(fr.index)
+            r = rec.step(fr.image, fr.t_ns * 1e-9, dense=True)
+            imgs.append(np.clip(r.image * 255.0 + 0.5, 0, 255).astype(np.uint8))
+            depth.append(_median_depth(r.points_cam, r.conf))
+            T_gt.append(np.full((4, 4), np.nan) if gt is None else gt["T_world_cam"])
+            if r.T_prev_cur is not None:
+                steps.append(float(np.linalg.norm(r.T_prev_cur[:3, 3])))
+    rec.close()
+    T_gt = np.stack(T_gt)
+    kf = np.arange(cfg.context, len(imgs), cfg.kf_every)
+    kf = kf[np.isfinite(T_gt[kf]).all((1, 2))]
+
+    def rel(a, b):
+        T = inv_T(T_gt[b]) @ T_gt[a]
+        return float(np.linalg.norm(T[:3, 3])), float(np.degrees(np.linalg.norm(so3_log(T[:3, :3])))), T
+
+    rng = np.random.default_rng(seed)
+    pairs = []
+    for f in kf:
+        earlier = kf[kf < f - exclude]
+        if not len(earlier):
+            continue
+        r = [rel(f, g)[:2] for g in earlier]
+        true = [g for g, (d, a) in zip(earlier, r, strict=True) if d < radius and a < angle_deg]
+        if true:
+            pairs.append((int(f), int(min(true, key=lambda g: rel(f, g)[0])), True))
+        far = [g for g, (d, a) in zip(earlier, r, strict=True) if d > 3 * radius or a > 60]
+        if far and rng.random() < false_share:
+            pairs.append((int(f), int(rng.choice(far)), False))
+    if len(pairs) > max_pairs:
+        pairs = [pairs[k] for k in np.linspace(0, len(pairs) - 1, max_pairs).astype(int)]
+    verifier = LoopVerifier(model_dir, cfg, threads=threads or 1)
+    step = float(np.median(steps)) if steps else 1.0
+    rows = []
+    try:
+        for f, g, is_true in pairs:
+            ctx = slice(f - cfg.context, f + 1), slice(g - cfg.context, g + 1)
+            matches, f_inl = fundamental_inliers(imgs[f], imgs[g])
+            ok, T, _, checks = verifier.verify(np.stack(imgs[ctx[0]]), np.stack(imgs[ctx[1]]), step, depth[f], depth[g])
+            d, a, T_true = rel(f, g)
+            rows.append(
+                {
+                    "frame_i": f,
+                    "frame_j": g,
+                    "true_revisit": is_true,
+                    "distance_m": d,
+                    "angle_deg": a,
+                    "accepted": ok,
+                    "rot_err_deg": float(np.degrees(np.linalg.norm(so3_log(T[:3, :3].T @ T_true[:3, :3])))),
+                    "f_matches": matches,
+                    "f_inliers": f_inl,
+                    **checks,
+                }
+            )
+    finally:
+        verifier.close()
+    keys = (
+        "f_inliers",
+        "inliers_fwd",
+        "inliers_bwd",
+        "rot_disagree_deg",
+        "trans_disagree_depth",
+        "model_pnp_rot_deg",
+        "ncc",
+        "overlap",
+        "rot_err_deg",
+    )
+
+    def summary(rs):
+        out = {"pairs": len(rs), "accepted": sum(r["accepted"] for r in rs)}
+        for k in keys:
+            v = np.array([r[k] for r in rs if r.get(k) is not None], float)
+            if len(v):
+                out[k] = {
+                    q: float(np.percentile(v, p))
+                    for q, p in (("min", 0), ("p10", 10), ("p50", 50), ("p90", 90), ("max", 100))
+                }
+        return out
+
+    # what a true pair looks like once PnP has verified it (enough inliers both ways)
+    verified = [r for r in rows if r["true_revisit"] and min(r["inliers_fwd"], r["inliers_bwd"]) >= cfg.min_inliers]
+    return {
+        "source": source,
+        "exclude_frames": exclude,
+        "radius_m": radius,
+        "angle_deg": angle_deg,
+        "config": {
+            k: getattr(cfg, k)
+            for k in (
+                "min_inliers",
+                "max_rot_deg",
+                "max_trans_depth",
+                "max_model_pnp_deg",
+                "min_ncc",
+                "min_overlap",
+                "min_f_inliers",
+            )
+        },
+        "true": summary([r for r in rows if r["true_revisit"]]),
+        "true_with_pnp_inliers": summary(verified),
+        "false": summary([r for r in rows if not r["true_revisit"]]),
+        "pairs": rows,
     }

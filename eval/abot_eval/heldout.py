@@ -11,11 +11,10 @@ from __future__ import annotations
 import cv2
 import numpy as np
 from abot_edge import StreamingReconstructor
-from abot_edge.metrics import constant_velocity, evaluate
 from abot_edge.package import load_package
 from abot_edge.se3 import compose_steps, make_T, relative_steps, so3_log
-
-from .sim import SimCamera
+from abot_eval.metrics import constant_velocity, evaluate
+from abot_sim import SimCamera
 
 HELDOUT_SEED_BASE = 1_000_000
 TRAIN_SEEDS = (500_000, 1_000_000)  # the default's clips (models/MODEL_CARD.md)
@@ -250,7 +249,7 @@ def evaluate_sequence(
     if units == "metric":  # metres out of the model: also scored without the scale fit
         row["model"]["ate_se3"] = evaluate(t, T_gt, t, T_est, "se3", deltas=(1,), max_diff=1e-6)["ate_rmse"]
     if pred_pts:
-        from abot_edge.recon_metrics import recon_metrics
+        from abot_eval.recon_metrics import recon_metrics
 
         # local point maps placed by the estimated trajectory, against the true surface
         # (each dense frame's depth rendered once: its camera points serve both scores)

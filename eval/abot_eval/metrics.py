@@ -5,9 +5,8 @@ ATE and RPE the way evo computes them (cross-checked in tests/sdk/test_metrics.p
 from __future__ import annotations
 
 import numpy as np
-
-from .errors import InputError
-from .se3 import compose_steps, inv_T, so3_log
+from abot_edge.errors import InputError
+from abot_edge.se3 import compose_steps, inv_T, so3_log
 
 ALIGNS = ("sim3", "se3", "none")
 

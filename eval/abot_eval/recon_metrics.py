@@ -10,8 +10,8 @@ plain Python machine lacks.)"""
 from __future__ import annotations
 
 import numpy as np
+from abot_edge.mapping import VoxelMap
 
-from .mapping import VoxelMap
 from .metrics import umeyama
 
 

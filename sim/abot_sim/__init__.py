@@ -18,8 +18,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 from abot_edge.errors import SourceError
-
-from .base import Frame, FrameSource
+from abot_edge.source import Frame, FrameSource
 
 NEAR = 0.05
 TEX = 512  # texture side in pixels

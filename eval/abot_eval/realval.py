@@ -14,10 +14,10 @@ from __future__ import annotations
 import logging
 
 import numpy as np
+from abot_devices.datasets import open_layout
 from abot_edge import StreamingReconstructor
-from abot_edge.metrics import constant_velocity, evaluate
+from abot_eval.metrics import constant_velocity, evaluate
 
-from .datasets import open_layout
 from .heldout import classical_vo, pose_response
 
 log = logging.getLogger(__name__)

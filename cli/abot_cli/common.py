@@ -1,0 +1,92 @@
+"""Helpers the commands share: progress, signals, the default package, JSON output."""
+
+from __future__ import annotations
+
+import signal
+import sys
+import time
+
+from abot_edge.errors import AbotEdgeError, InputError
+from abot_edge.package import check_step_smooth
+
+
+def _need_export():
+    try:
+        import abot_export  # noqa: F401
+        import torch  # noqa: F401
+    except ImportError as e:
+        raise AbotEdgeError(
+            f"this command needs the export extra ({e.name} missing): pip install 'abot-edge[export]'"
+        ) from None
+
+
+def _peak_rss_mb() -> float:
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+class _Progress:
+    """tqdm when installed, else a line to stderr every few seconds."""
+
+    def __init__(self, total: int | None, desc: str):
+        self.n, self.t0, self.last = 0, time.perf_counter(), 0.0
+        try:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, desc=desc, unit="frame", file=sys.stderr, dynamic_ncols=True)
+        except ImportError:
+            self.bar = None
+        self.desc = desc
+
+    def update(self, **postfix) -> None:
+        self.n += 1
+        if self.bar is not None:
+            self.bar.update(1)
+            if postfix:
+                self.bar.set_postfix(postfix, refresh=False)
+        elif time.perf_counter() - self.last > 5:
+            self.last = time.perf_counter()
+            fps = self.n / (self.last - self.t0)
+            print(f"{self.desc}: {self.n} frames, {fps:.1f} fps", file=sys.stderr)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _sigterm_to_interrupt() -> None:
+    def handler(signum, frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    signal.signal(signal.SIGTERM, handler)
+
+
+def track_mode(mode: str | None) -> str | None:
+    """``--track-refine`` -> the reconstructor's ``track_refine`` (None for off)."""
+    return None if mode in (None, "off") else mode
+
+
+def step_smooth(v: float | None, default: float | str | None = None) -> float | str | None:
+    """``--step-smooth`` as told (0: off), else ``default`` (``run``, ``demo``:
+    "auto", the package's own ``step_smooth_s`` or ``stepfilter.DEFAULT_TAU_S``)."""
+    if v is None:
+        return default
+    try:
+        return check_step_smooth(v) or None
+    except ValueError as e:
+        raise InputError(f"--step-smooth {v}: {e}") from None
+
+
+def _port_baud(spec: str) -> tuple[str, int]:
+    """``/dev/ttyUSB0:921600`` -> (port, 921600); ``loop://`` -> (loop://, 115200)."""
+    head, _, tail = spec.rpartition(":")
+    if head and tail.isdigit():
+        return head, int(tail)
+    return spec, 115200
+
+
+STEP_SMOOTH_HELP = (
+    "time constant (s) of the step-length filter: each step keeps its direction, its length follows the "
+    "filtered speed (abot_edge.stepfilter; 0: off; see models/MODEL_CARD.md)"
+)

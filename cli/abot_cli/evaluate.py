@@ -1,0 +1,322 @@
+"""``heldout``, ``validate``, ``bench``, ``loop-bench``, ``eval``: measurements against ground truth."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from abot_edge.errors import AbotEdgeError, InputError
+from abot_edge.tracks import MODES as TRACK_MODES
+
+from .common import STEP_SMOOTH_HELP, step_smooth, track_mode
+
+
+def _emit(res: dict, out: str | None) -> int:
+    """Print a JSON report (and write it to ``out`` when given)."""
+    text = json.dumps(res, indent=2)
+    if out:
+        Path(out).write_text(text + "\n")
+    print(text)
+    return 0
+
+
+def _camera(spec: str | None) -> tuple[int, int, float] | None:
+    """``WxH@HFOV`` (e.g. 620x188@81) -> (width, height, hfov_deg)."""
+    if spec is None:
+        return None
+    import re
+
+    m = re.fullmatch(r"(\d+)x(\d+)@([\d.]+)", spec)
+    if not m or not 10 <= float(m.group(3)) < 170 or min(int(m.group(1)), int(m.group(2))) < 16:
+        raise AbotEdgeError(f"--camera {spec!r}: expected WIDTHxHEIGHT@HFOV_DEG, e.g. 620x188@81")
+    return int(m.group(1)), int(m.group(2)), float(m.group(3))
+
+
+def cmd_heldout(args) -> int:
+    from abot_eval.heldout import heldout_table
+
+    res = heldout_table(
+        args.model,
+        n_frames=args.frames,
+        seeds=args.seeds,
+        vo=not args.no_vo,
+        recon_every=args.recon_every,
+        refiner=not args.no_refiner,
+        fps=args.fps,
+        track_refine=track_mode(getattr(args, "track_refine", None)),
+        step_smooth_s=step_smooth(args.step_smooth),
+        camera=_camera(args.camera),
+        **({"seed_base": args.seed_base} if args.seed_base is not None else {}),
+        **({"sequences": _sequences(args.sequences)} if args.sequences else {}),
+    )
+    return _emit(res, args.out)
+
+
+def cmd_validate(args) -> int:
+    """Real recordings with ground truth: model alone and run's pipeline against the baselines."""
+    from abot_eval.realval import markdown, validate
+
+    recs = []
+    for spec in args.recording:
+        name, _, path = spec.partition("=") if "=" in spec else ("", "", spec)
+        recs.append((name or Path(path.split("@")[0]).name + (f"@{path.split('@')[1]}" if "@" in path else ""), path))
+    done = []
+
+    def progress(row):
+        done.append(row["name"])
+        print(f"abot-edge validate: {row['name']} done ({len(done)}/{len(recs)})", file=sys.stderr)
+
+    try:
+        res = validate(args.model, recs, vo=not args.no_vo, progress=progress)
+    except ValueError as e:
+        raise AbotEdgeError(f"validate: {e}") from None
+    res["markdown"] = markdown(res)
+    print(res["markdown"], file=sys.stderr)
+    return _emit(res, args.out)
+
+
+def _sequences(spec: str) -> list[tuple[str, str]]:
+    """``SCENE:TRAJECTORY[,...]`` (a trajectory may hold colons: ``street:real:kitti00@60``)."""
+    from abot_sim import SCENES
+
+    out = []
+    for item in filter(None, (x.strip() for x in spec.split(","))):
+        scene, _, traj = item.partition(":")
+        if scene not in SCENES or not traj:
+            raise InputError(f"--sequences item {item!r}: expected SCENE:TRAJECTORY, SCENE one of {sorted(SCENES)}")
+        out.append((scene, traj))
+    return out
+
+
+def _torch_reference(model_dir, checkpoint: str | None):
+    """The PyTorch model the package was exported from, for the bench's
+    baselines; or a string saying why there is none."""
+    try:
+        import torch  # noqa: F401
+        from abot_export.verify import reference_for
+    except ImportError:
+        return "torch / export extra not installed"
+    from abot_edge.package import load_package
+
+    try:
+        return reference_for(load_package(model_dir), checkpoint)
+    except ValueError as e:  # a checkpoint package without --checkpoint: no reference to time
+        return str(e)
+
+
+def cmd_bench(args) -> int:
+    from abot_eval.bench import run_bench, run_pipeline_bench
+
+    if args.pipeline:
+        return _emit(
+            run_pipeline_bench(args.model, frames=args.frames, provider=args.provider, threads=args.threads), args.out
+        )
+    res = run_bench(
+        args.model,
+        frames=args.frames,
+        pose_only=args.pose_only,
+        provider=args.provider,
+        threads=args.threads,
+        warmup=args.warmup,
+        torch_frames=args.torch_frames,
+        heap=args.heap,
+        reference=None if args.no_torch else _torch_reference(args.model, args.checkpoint),
+        track_refine=track_mode(getattr(args, "track_refine", None)),
+    )
+    return _emit(res, args.out)
+
+
+def cmd_loop_bench(args) -> int:
+    """Loop closure on the simulated camera: per-frame stream latency with the
+    backend off and on (same sequence, same process), ATE without and with it
+    (the model's odometry and ground truth with injected drift), and a
+    sequence that never revisits."""
+    from abot_eval.loop_eval import measure_checks, run_loop_sequence
+
+    if args.checks:
+        try:
+            exclude, radius, angle = (float(v) for v in args.revisit.split(","))
+        except ValueError:
+            raise InputError(f"--revisit {args.revisit!r}: FRAMES,METRES,DEGREES (e.g. 120,0.3,20)") from None
+        res = {
+            src: measure_checks(args.model, src, int(exclude), radius, angle, threads=args.threads)
+            for src in args.checks
+        }
+        return _emit(res, args.out)
+
+    def clean(r):
+        r.pop("_lc", None)
+        return r
+
+    kw = {"n_frames": args.frames, "threads": args.threads}
+    off = clean(run_loop_sequence(args.model, "loop", odometry="model", loop=False, **kw))
+    on = clean(run_loop_sequence(args.model, "loop", odometry="model", loop=True, **kw))
+    noisy = clean(run_loop_sequence(args.model, "loop", odometry="noisy", inject_wrong=True, **kw))
+    room = clean(run_loop_sequence(args.model, "room", "handheld", odometry="noisy", **kw))
+    street = clean(run_loop_sequence(args.model, "street", "drive", seed=1_000_007, odometry="noisy", **kw))
+    lat = {k: on["latency_ms"][k] / off["latency_ms"][k] for k in ("mean", "median", "p95")}
+    res = {
+        "model": str(args.model),
+        "frames": args.frames,
+        "latency_ms_off": off["latency_ms"],
+        "latency_ms_on": on["latency_ms"],
+        "latency_ratio_on_off": lat,
+        "model_odometry": on,
+        "noisy_odometry": noisy,
+        "noisy_odometry_room_handheld": room,
+        "never_revisits": street,
+        "ate_drop": {
+            "model_odometry": 1 - on["lc"]["ate_rmse"] / on["raw"]["ate_rmse"],
+            "noisy_odometry": 1 - noisy["lc"]["ate_rmse"] / noisy["raw"]["ate_rmse"],
+            "noisy_odometry_room_handheld": 1 - room["lc"]["ate_rmse"] / room["raw"]["ate_rmse"],
+        },
+    }
+    return _emit(res, args.out)
+
+
+def cmd_eval(args) -> int:
+    import numpy as np
+    from abot_edge.trajectory import read_trajectory
+    from abot_eval.metrics import evaluate
+    from abot_eval.plot import plot_trajectories
+
+    t_gt, T_gt = read_trajectory(args.gt, args.gt_format)
+    t_est, T_est = read_trajectory(args.pred, args.pred_format)
+    by_stamp = not ("kitti" in (args.gt_format, args.pred_format) or _is_kitti(args.gt) or _is_kitti(args.pred))
+    res = evaluate(
+        t_gt,
+        T_gt,
+        t_est,
+        T_est,
+        args.align,
+        deltas=tuple(args.deltas),
+        max_diff=args.max_diff,
+        associate_stamps=by_stamp,
+    )
+    series = res.pop("_series")
+    if args.plot:
+        plot_trajectories(
+            args.plot,
+            series["gt"][:, :3, 3],
+            series["aligned"][:, :3, 3],
+            series["ate"],
+            title=f"ATE {res['ate_rmse']:.4g} ({args.align})",
+            rpe_r=series.get("rpe_r"),
+        )
+        res["plot"] = args.plot
+    if args.series:
+        res["series"] = {k: np.asarray(series[k]).round(6).tolist() for k in ("ate", "rpe_t", "rpe_r") if k in series}
+    print(json.dumps(res, indent=2))
+    return 0
+
+
+def _is_kitti(path) -> bool:
+    from abot_edge.trajectory import _rows
+
+    return not str(path).endswith(".csv") and len(_rows(Path(path))[0]) == 12
+
+
+def add_commands(sub) -> None:
+    ho = sub.add_parser("heldout", help="held-out simulated sequences: model vs constant velocity vs classical VO")
+    ho.add_argument("--model", required=True)
+    ho.add_argument("--frames", type=int, default=150)
+    ho.add_argument("--seeds", type=int, default=1)
+    ho.add_argument("--no-vo", action="store_true")
+    ho.add_argument("--fps", type=float, default=15.0, help="camera rate (the published table is at 15)")
+    ho.add_argument("--no-refiner", action="store_true", help="run the package without its refiner (ablation)")
+    ho.add_argument("--recon-every", type=int, default=0, help="also score dense points every N-th frame")
+    ho.add_argument(
+        "--track-refine", default=None, choices=(*TRACK_MODES, "off"), help="the SDK's KLT track refinement"
+    )
+    ho.add_argument("--step-smooth", type=float, default=None, help=STEP_SMOOTH_HELP + " (default off)")
+    ho.add_argument(
+        "--sequences",
+        default=None,
+        help="SCENE:TRAJECTORY,... instead of the published five kinds (e.g. street:real:kitti00@60)",
+    )
+    ho.add_argument(
+        "--seed-base",
+        type=int,
+        default=None,
+        help="sequence k, seed s -> SEED_BASE + 100 k + s (default: the held-out range; 500: validation)",
+    )
+    ho.add_argument(
+        "--camera",
+        default=None,
+        metavar="WxH@HFOV",
+        help="the simulated camera's size and horizontal field of view (default 504x280@70; KITTI's: 620x188@81)",
+    )
+    ho.add_argument("--out", default=None)
+    ho.set_defaults(fn=cmd_heldout)
+
+    b = sub.add_parser("bench", help="FPS / latency / memory with the paper's protocol, vs torch and no-cache")
+    b.add_argument("--model", required=True)
+    b.add_argument("--frames", type=int, default=300)
+    b.add_argument("--warmup", type=int, default=64)
+    b.add_argument("--pose-only", action="store_true")
+    b.add_argument(
+        "--pipeline",
+        action="store_true",
+        help="run's pipeline as a user runs it (tracks, filter, dense, map, writers; decode excluded): pipeline_fps "
+        "and the latency of each stage",
+    )
+    b.add_argument("--provider", default="cpu")
+    b.add_argument("--threads", type=int, default=None)
+    b.add_argument("--torch-frames", type=int, default=100, help="frames for the torch and no-cache baselines")
+    b.add_argument("--no-torch", action="store_true", help="skip the torch baselines")
+    b.add_argument("--checkpoint", default=None, help="the package's source checkpoint (for the torch baselines)")
+    b.add_argument("--heap", action="store_true", help="also track the Python heap (tracemalloc; slower)")
+    b.add_argument("--track-refine", default=None, choices=(*TRACK_MODES, "off"))
+    b.add_argument("--out", default=None, help="also write the JSON here")
+    b.set_defaults(fn=cmd_bench)
+
+    lb = sub.add_parser("loop-bench", help="loop closure on the simulated camera: latency off/on, ATE without/with")
+    lb.add_argument("--model", required=True)
+    lb.add_argument("--frames", type=int, default=400)
+    lb.add_argument("--threads", type=int, default=None)
+    lb.add_argument(
+        "--checks",
+        action="append",
+        default=[],
+        metavar="SOURCE",
+        help="instead: what the verifier's checks measure on true and false revisits of SOURCE (sim:... or a "
+        "dataset folder with ground truth; repeatable): the figures LoopConfig's thresholds are set from",
+    )
+    lb.add_argument(
+        "--revisit",
+        default="90,2.0,30",
+        help="with --checks: a true revisit is a keyframe more than FRAMES after a place it comes back to within "
+        "METRES and DEGREES (default 90,2.0,30; 7-Scenes: 120,0.3,20)",
+    )
+    lb.add_argument("--out", default=None, help="also write the JSON here")
+    lb.set_defaults(fn=cmd_loop_bench)
+
+    va = sub.add_parser(
+        "validate",
+        help="real recordings with ground truth (dataset layouts): model alone and run's pipeline against constant "
+        "velocity and classical VO; a still camera by how far each estimate wanders",
+    )
+    va.add_argument("--model", required=True)
+    va.add_argument(
+        "--recording",
+        action="append",
+        required=True,
+        metavar="[NAME=]DIR[@A:B]",
+        help="a dataset folder with ground truth, frames A..B-1 (repeatable)",
+    )
+    va.add_argument("--no-vo", action="store_true", help="skip the classical VO baseline")
+    va.add_argument("--out", default=None, help="write the JSON report here too")
+    va.set_defaults(fn=cmd_validate)
+
+    ev = sub.add_parser("eval", help="ATE / RPE of a trajectory against ground truth")
+    ev.add_argument("--pred", required=True)
+    ev.add_argument("--gt", required=True)
+    ev.add_argument("--align", default="sim3", choices=["sim3", "se3", "none"])
+    ev.add_argument("--plot", default=None, help="PNG: aligned top view over the ground truth + error curve")
+    ev.add_argument("--pred-format", default="auto", choices=["auto", "tum", "kitti", "euroc"])
+    ev.add_argument("--gt-format", default="auto", choices=["auto", "tum", "kitti", "euroc"])
+    ev.add_argument("--max-diff", type=float, default=0.01, help="timestamp association tolerance (s)")
+    ev.add_argument("--deltas", type=int, nargs="+", default=[1, 5, 10], help="RPE frame gaps")
+    ev.add_argument("--series", action="store_true", help="include per-frame ATE and running RPE (gap 1) lists")
+    ev.set_defaults(fn=cmd_eval)
