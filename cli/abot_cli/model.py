@@ -172,7 +172,13 @@ def add_commands(sub) -> None:
         help="auto: leave the refiner graph out when the checkpoint never trained it (stage P/I)",
     )
     e.add_argument("--seed", type=int, default=0)
-    e.add_argument("--precision", default="fp32", choices=["fp32", "fp16"])
+    e.add_argument(
+        "--precision",
+        default="fp32",
+        choices=["fp32", "fp16", "int8"],
+        help="int8: dynamic quantization of the MatMul weights (onnxruntime.quantization); its accuracy against fp32 "
+        "is in docs/results/int8_default.json",
+    )
     e.add_argument(
         "--map-conf",
         type=float,

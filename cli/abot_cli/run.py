@@ -85,7 +85,7 @@ def run_stream(
     spec = source
     import numpy as np
     from abot_devices import open_source
-    from abot_edge.mapping import VoxelMap
+    from abot_edge.mapping import MapInserter, VoxelMap
     from abot_edge.reconstructor import StreamingReconstructor
     from abot_edge.writers import TrajectoryWriter, write_frame_npz, write_ply
 
@@ -118,6 +118,7 @@ def run_stream(
         lc.on_update = lambda lc_: lc_.write(out, with_map=False, with_log=False)
     conf = rec.package.map_conf if conf is None else conf  # the package's own threshold unless told
     vmap = None if pose_only else VoxelMap(voxel_size=voxel, conf_threshold=conf)
+    inserter = None if vmap is None else MapInserter(vmap)  # frame t's insert runs beside frame t+1's step
     traj = TrajectoryWriter(out / "trajectory_tum.txt", out / "trajectory_kitti.txt")
     source = open_source(spec, layout=layout, topic=topic)
     if hasattr(source, "render") and max_frames is not None:
@@ -175,9 +176,9 @@ def run_stream(
                     rr.log(res)
                 if fox is not None:
                     fox.log(res)
-                if vmap is not None and res.points_world is not None:
-                    with _whole_frame():  # the map is never left with half a frame in it
-                        vmap.insert(res.points_world, res.conf, res.image)
+                if inserter is not None and res.points_world is not None:
+                    with _whole_frame():  # handed over whole; the map's thread never sees a signal
+                        inserter.put(res.points_world, res.conf, res.image)
                 if npz:
                     write_frame_npz(out / "frames", res)
                 if lc is not None:
@@ -205,6 +206,12 @@ def run_stream(
             # a finished stream waits for the last verifications; an interrupted one does not
             lc.close(drain=status == "completed")
             lc.write(out)
+        if inserter is not None:
+            try:
+                inserter.close()  # the frames handed over (at most two) go in before the map is written
+            except Exception as e:  # noqa: BLE001 - the other outputs are written; the error is reported
+                log.exception("map insert failed")
+                error = error or f"map insert failed: {e}"
         if vmap is not None and len(vmap):
             pts, cols = vmap.points()
             write_ply(out / "map.ply", pts, cols)

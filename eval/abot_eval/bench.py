@@ -179,17 +179,20 @@ def run_pipeline_bench(
     the still check, the package's step filter, the dense head), the voxel
     map and the trajectory writers. ``pipeline_fps`` and the mean latency of
     each stage (``ms_per_frame``: ``step`` split into its graphs and the
-    tracks, ``map``, ``writers``)."""
+    tracks (the wait for the KLT thread and the solve: the tracking itself
+    runs beside the graphs), ``map`` (handing the frame to the map's thread:
+    the insert runs beside the next step), ``writers``)."""
     import tempfile
     from pathlib import Path
 
-    from abot_edge.mapping import VoxelMap
+    from abot_edge.mapping import MapInserter, VoxelMap
     from abot_edge.writers import TrajectoryWriter
 
     rec = StreamingReconstructor(
         model_dir, provider=provider, threads=threads, track_refine="direction", step_smooth_s="auto"
     )
     vmap = VoxelMap(conf_threshold=rec.package.map_conf)
+    inserter = MapInserter(vmap)  # as run builds its map: beside the next frame's step
     data = make_frames(frames + warmup, 480, 640)
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(out_dir or tmp)
@@ -207,13 +210,14 @@ def run_pipeline_bench(
             res = rec.step(data[warmup + i], timestamp=i / fps_in)
             b = time.perf_counter()
             if res.points_world is not None:
-                vmap.insert(res.points_world, res.conf, res.image)
+                inserter.put(res.points_world, res.conf, res.image)
             c = time.perf_counter()
             traj.write(res.T_world_cam, res.timestamp)
             d = time.perf_counter()
             ms["step"] += (b - a) * 1e3
             ms["map"] += (c - b) * 1e3
             ms["writers"] += (d - c) * 1e3
+        inserter.close()  # the last frames' inserts count in the elapsed time
         elapsed = time.perf_counter() - t0
         traj.close()
     out = {

@@ -21,13 +21,18 @@ log = logging.getLogger(__name__)
 
 PACKAGE_FORMAT = "abot-edge-package"
 OPSET = 20
-PRECISIONS = ("fp32", "fp16")
+PRECISIONS = ("fp32", "fp16", "int8")
 # Per-precision tolerances checked by `abot-edge verify` (abs on poses/refiner,
 # abs on points relative to their scale). fp16 figures measured on tiny.
 TOLERANCE = {
     "fp32": {"pose": 1e-4, "points_rel": 1e-4, "conf": 1e-3, "dw": 1e-4, "trajectory": 1e-3},
     # tiny fp16 measured: pose 1.9e-3, points_rel 5.0e-3, conf 3.0e-3, dw 4.1e-4, trajectory 1.6e-2 (36 frames)
     "fp16": {"pose": 1e-2, "points_rel": 2e-2, "conf": 2e-2, "dw": 5e-3, "trajectory": 1e-1},
+    # int8 (dynamic: MatMul weights as int8, activations at run time), the default
+    # checkpoint measured over 36 frames: pose 1.1e-3, points_rel 3.2e-2, conf 5.3e-2,
+    # dw 5.1e-4, ds 2.5e-2 (the step length's log residual), trajectory 1.0e-2
+    # (docs/results/int8_default.json); about twice that
+    "int8": {"pose": 5e-3, "points_rel": 6e-2, "conf": 1e-1, "dw": 5e-3, "ds": 5e-2, "trajectory": 5e-2},
 }
 SIZE_EXTERNAL = 1 << 30  # models over 1 GiB of fp32 weights use external data (protobuf limit 2 GiB)
 
@@ -41,6 +46,24 @@ def _convert_fp16(path: Path, external: bool) -> None:
     del m
     _remove(path)
     _save_proto(m16, path, external)
+
+
+def _quantize_int8(path: Path) -> None:
+    """Dynamic int8 quantization (onnxruntime.quantization): the MatMul
+    weights stored as int8, activations quantized at run time; everything
+    else (norms, softmax, RoPE, the heads' small layers) stays fp32."""
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    q = path.with_name(path.stem + ".int8.onnx")
+    quantize_dynamic(
+        str(path),
+        str(q),
+        weight_type=QuantType.QInt8,
+        op_types_to_quantize=["MatMul"],
+        extra_options={"MatMulConstBOnly": True},
+    )
+    _remove(path)
+    os.replace(q, path)
 
 
 def _remove(path: Path) -> None:
@@ -133,6 +156,8 @@ def export_package(
         del prog
         if precision == "fp16":
             _convert_fp16(path, external)
+        elif precision == "int8":
+            _quantize_int8(path)
         ext = [p.name for p in tmp.glob(f"{name}.onnx.data")]
         graphs[name] = {
             "file": path.name,

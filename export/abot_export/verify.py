@@ -73,7 +73,7 @@ def verify_package(
         "points_rel": err["points_rel"] <= tol["points_rel"],
         "conf": err["conf"] <= tol["conf"],
         "dw": err["dw"] <= tol["dw"],
-        "ds": err["ds"] <= tol["dw"],  # the refiner's other residual, at its tolerance
+        "ds": err["ds"] <= tol.get("ds", tol["dw"]),  # the refiner's other residual (dw's tolerance unless stated)
         "trajectory": err["trajectory"] <= tol["trajectory"],
     }
     return {

@@ -87,3 +87,57 @@ class VoxelMap:
 
     def nbytes(self) -> int:
         return self.keys.nbytes + self.sums.nbytes + self.colors.nbytes + self.counts.nbytes
+
+
+class MapInserter:
+    """``VoxelMap.insert`` on a thread of its own, so the map of frame t is
+    built while the graphs of frame t+1 run (numpy's sorts and onnxruntime
+    release the GIL). ``put`` hands over the frame's arrays (they must not
+    be written afterwards; ``FrameResult``'s are fresh per frame); at most
+    ``depth`` frames wait, then ``put`` waits: nothing is dropped. ``flush``
+    returns when every frame handed over is in the map; ``close`` flushes and
+    stops the thread. An insert that failed raises from the next call."""
+
+    def __init__(self, vmap: VoxelMap, depth: int = 2):
+        import queue
+        import threading
+
+        self.map = vmap
+        self._q: queue.Queue = queue.Queue(maxsize=depth)
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name="abot-map", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while True:
+            item = self._q.get()
+            try:
+                if item is None:
+                    return
+                if self._error is None:
+                    self.map.insert(*item)
+            except BaseException as e:  # noqa: BLE001 - handed to the caller on its next call
+                self._error = e
+            finally:
+                self._q.task_done()
+
+    def _raise(self) -> None:
+        if self._error is not None:
+            e, self._error = self._error, None
+            raise e
+
+    def put(self, points_world: np.ndarray, conf: np.ndarray, colors: np.ndarray | None = None) -> None:
+        self._raise()
+        if not self._thread.is_alive():
+            raise RuntimeError("MapInserter.put() after close()")
+        self._q.put((points_world, conf, colors))
+
+    def flush(self) -> None:
+        self._q.join()
+        self._raise()
+
+    def close(self) -> None:
+        if self._thread.is_alive():
+            self._q.put(None)
+            self._thread.join()
+        self._raise()

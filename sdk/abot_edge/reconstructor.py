@@ -22,7 +22,7 @@ from .preprocess import fit_to, to_rgb_float
 from .runtime import RuntimeConfig, make_session
 from .se3 import PoseChain, make_T, so3_exp, svd_orthogonalize, transform_points
 from .stepfilter import DEFAULT_TAU_S, StepLengthFilter
-from .tracks import TrackConfig, refine_step, to_gray_u8
+from .tracks import TrackConfig, klt_tracks, refine_step, to_gray_u8
 
 log = logging.getLogger(__name__)
 
@@ -285,6 +285,15 @@ class StreamingReconstructor:
             "track_steps_shrunk": 0,
         }
         self._track_prev: tuple[np.ndarray, np.ndarray, float] | None = None  # gray, depth, focal of frame n-1
+        # KLT of frame n-1 -> n runs on this thread while the graphs run (OpenCV
+        # and onnxruntime release the GIL). On 2 cores the sessions keep both
+        # threads: 36.9 fps for the whole pipeline against 34.1 with one
+        # (bench --pipeline, same sitting)
+        self._track_pool = None
+        if track_refine is not None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._track_pool = ThreadPoolExecutor(1, thread_name_prefix="abot-klt")
         self._track_ms, self._track_calls = 0.0, 0
         self._last_ts: float | None = None
         self._last_size: tuple[int, int] | None = None
@@ -309,6 +318,9 @@ class StreamingReconstructor:
 
     def close(self) -> None:
         self._enc = self._dec = self._dense = self._ref = None
+        if self._track_pool is not None:
+            self._track_pool.shutdown(wait=True)
+            self._track_pool = None
 
     def __enter__(self) -> StreamingReconstructor:
         return self
@@ -372,6 +384,11 @@ class StreamingReconstructor:
             else:
                 self._image_prev[:] = self._image
         self._image[0] = frame.transpose(2, 0, 1)
+        klt = gray = None
+        if self.track_cfg is not None:
+            gray = to_gray_u8(frame)
+            if self._track_prev is not None and self.index > 0:
+                klt = self._track_pool.submit(klt_tracks, self._track_prev[0], gray, self.track_cfg)
         lat = {"encoder": self._enc.run()}
 
         n = self.index
@@ -418,14 +435,14 @@ class StreamingReconstructor:
                 self._f_hist[-1] = self._f[0]
                 self._f_valid[-1] = 1.0
             T_prev_cur = make_T(R, t)
-        track_info = gray = None
+        track_info = None
         if self.track_cfg is not None:
             t0 = time.perf_counter()
-            gray = to_gray_u8(frame)
+            tracks = klt.result() if klt is not None else None  # waits only when the graphs were quicker
             if T_prev_cur is not None and self._track_prev is not None:
                 g_prev, z_prev, f_prev = self._track_prev
                 T_model = T_prev_cur
-                T_prev_cur, track_info = refine_step(g_prev, gray, z_prev, f_prev, T_model, self.track_cfg)
+                T_prev_cur, track_info = refine_step(g_prev, gray, z_prev, f_prev, T_model, self.track_cfg, tracks)
                 track_info.update(T_model=T_model, focal_px=f_prev)
                 self.stats["track_fallbacks"] += int(track_info["used"] == 0)
                 self.stats["track_steps_shrunk"] += int("length_scale" in track_info)

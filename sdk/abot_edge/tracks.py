@@ -131,20 +131,23 @@ def refine_step(
     focal_px: float,
     T_prev_cur: np.ndarray,
     cfg: TrackConfig,
+    tracks: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, dict]:
     """The model's ``T_prev_cur`` ``[4, 4]`` refined by tracks (see the module
     docstring). ``depth_prev`` ``[H, W]``: the previous frame's depth (model
     units); ``focal_px``: the pinhole focal at this resolution, principal
-    point at the image centre. Returns the refined pose and ``{tracks, used,
-    rot_change_deg}``; with fewer than ``min_tracks`` usable tracks the model's
-    pose comes back unchanged (``used`` 0)."""
+    point at the image centre; ``tracks``: ``klt_tracks(gray_prev, gray_cur,
+    cfg)`` when already computed (the reconstructor tracks while the graphs
+    run). Returns the refined pose and ``{tracks, used, rot_change_deg}``;
+    with fewer than ``min_tracks`` usable tracks the model's pose comes back
+    unchanged (``used`` 0)."""
     import cv2
 
     H, W = depth_prev.shape
     info = {"tracks": 0, "used": 0, "rot_change_deg": 0.0}
     if not (np.isfinite(focal_px) and focal_px > 0):
         return T_prev_cur, info
-    a, b = klt_tracks(gray_prev, gray_cur, cfg)
+    a, b = klt_tracks(gray_prev, gray_cur, cfg) if tracks is None else tracks
     info["tracks"] = len(a)
     if len(a) < cfg.min_tracks:
         return T_prev_cur, info

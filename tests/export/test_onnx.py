@@ -1,10 +1,13 @@
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
 from abot_edge import PackageError, load_package
 from abot_export.verify import verify_package
+
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_verify_tiny_fp32_over_3k_frames(tiny_package):
@@ -128,6 +131,36 @@ def test_fp16_package_verifies_within_stated_tolerance(tmp_path):
     # fp16 is genuinely lower precision than fp32 (the conversion happened)
     assert report["max_abs_error"]["pose"] > 1e-5
     assert np.isfinite(list(report["max_abs_error"].values())).all()
+
+
+def test_int8_package_is_quantized_and_verifies_within_stated_tolerance(tmp_path, tiny_package):
+    """``export --precision int8``: the MatMul weights stored as int8 (the
+    graphs shrink, DynamicQuantizeLinear / MatMulInteger in them), and the
+    trained default checkpoint's int8 package follows the PyTorch reference
+    within the int8 tolerance (random weights quantize far worse: tiny with
+    unit init is off by 0.13 in pose, so only the structure is checked there)."""
+    import onnx
+    from abot_export.checkpoint import file_sha256, load_checkpoint
+    from abot_export.config import get_config
+    from abot_export.model import build_model
+    from abot_export.onnx_export import TOLERANCE, export_package
+
+    model = build_model(get_config("tiny"), seed=7, init="unit")
+    export_package(model, tmp_path / "tiny8", "int8", source={"kind": "random-init", "seed": 7, "init": "unit"})
+    ops = {n.op_type for n in onnx.load(str(tmp_path / "tiny8" / "decoder_step.onnx")).graph.node}
+    assert {"DynamicQuantizeLinear", "MatMulInteger"} <= ops, ops
+    size = lambda d: (d / "decoder_step.onnx").stat().st_size  # noqa: E731
+    assert size(tmp_path / "tiny8") < 0.6 * size(tiny_package)  # tiny: 0.53 (its RoPE tables stay fp32)
+    ckpt = ROOT / "models" / "default.safetensors"
+    if not ckpt.is_file():
+        pytest.skip("no default checkpoint")
+    trained, _ = load_checkpoint(ckpt)
+    src = {"kind": "checkpoint", "file": ckpt.name, "sha256": file_sha256(ckpt)}
+    export_package(trained, tmp_path / "default8", "int8", source=src)
+    report = verify_package(tmp_path / "default8", frames=36, checkpoint=str(ckpt))
+    assert report["ok"], report
+    assert report["tolerance"] == TOLERANCE["int8"] and report["precision"] == "int8"
+    assert report["max_abs_error"]["pose"] > 1e-5  # quantized: not fp32's result (fp32: ~1e-7)
 
 
 @pytest.mark.parametrize("corr", [0, 2], ids=["coarse", "coarse+corr"])

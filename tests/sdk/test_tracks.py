@@ -116,3 +116,20 @@ def test_reconstructor_track_refine_pose_only(tiny_package):
         assert [r.points_cam is not None for r in out] == [i % 3 == 0 for i in range(8)]
         for r, T in zip(out[1:], base[1:], strict=True):
             assert np.linalg.norm(r.T_prev_cur[:3, 3]) == pytest.approx(np.linalg.norm(T[:3, 3]), rel=1e-9)
+
+
+def test_tracking_beside_the_graphs_gives_what_tracking_after_them_gives(tiny_package):
+    """The reconstructor tracks frame n-1 -> n on its own thread while the
+    graphs run; the refined step is exactly what ``refine_step`` computes
+    from the same inputs afterwards, in order."""
+    cam = SimCamera("room", "handheld", n_frames=8, width=224, height=126, seed=22)
+    with StreamingReconstructor(tiny_package, track_refine="direction", keep_image=True) as rec:
+        for k, f in enumerate(cam):
+            before = rec._track_prev
+            r = rec.step(f.image)
+            if k == 0:
+                continue
+            g_prev, z_prev, f_prev = before
+            want, info = refine_step(g_prev, to_gray_u8(r.image), z_prev, f_prev, r.tracks["T_model"], rec.track_cfg)
+            assert np.array_equal(r.T_prev_cur, want) and info["used"] == r.tracks["used"]
+    assert rec._track_pool is None  # close() stopped the tracking thread

@@ -82,3 +82,31 @@ def test_voxel_map_means_equal_a_per_voxel_reference(rng):
     got = {tuple(np.floor(p / 0.25).astype(int)): np.r_[p, c] for p, c in zip(pts, cols, strict=True)}
     for key, rows in ref.items():
         np.testing.assert_allclose(got[key], np.mean(rows, 0), atol=1e-5)
+
+
+def test_map_inserter_builds_the_same_map_on_its_thread(rng):
+    """Frames handed to the map's thread give the map that inserting them in
+    order gives; close() waits for the last ones; a failed insert is raised
+    to the caller, not lost."""
+    from abot_edge.mapping import MapInserter
+
+    frames = [
+        ((rng.normal(size=(3000, 3)) + [0.2 * f, 0, 0]).astype(np.float32), rng.random(3000), rng.random((3000, 3)))
+        for f in range(20)
+    ]
+    ref = VoxelMap(voxel_size=0.1, conf_threshold=0.2, max_points_per_frame=10**6)
+    for p, c, col in frames:
+        ref.insert(p, c, col)
+    vm = VoxelMap(voxel_size=0.1, conf_threshold=0.2, max_points_per_frame=10**6)
+    ins = MapInserter(vm, depth=2)
+    for p, c, col in frames:
+        ins.put(p, c, col)
+    ins.close()
+    assert np.array_equal(vm.keys, ref.keys) and np.array_equal(vm.counts, ref.counts)
+    np.testing.assert_allclose(vm.points()[0], ref.points()[0])
+    with pytest.raises(RuntimeError, match="after close"):
+        ins.put(*frames[0])
+    bad = MapInserter(VoxelMap())
+    bad.put(np.zeros((5, 3), np.float32), np.ones(4))  # conf of the wrong length
+    with pytest.raises((ValueError, IndexError)):
+        bad.close()
