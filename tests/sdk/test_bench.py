@@ -67,3 +67,25 @@ def test_pipeline_bench_reports_every_stage_of_runs_pipeline(tiny_package, tmp_p
     assert sum(ms["step_parts"].values()) <= ms["step"] * 1.05
     rows = [ln for ln in (tmp_path / "trajectory_tum.txt").read_text().splitlines() if not ln.startswith("#")]
     assert len(rows) == 12 and r["map_points"] > 0
+
+
+def test_gpu_check_script_dry_run_on_cpu(tmp_path):
+    """scripts/gpu_check.sh, the one command for a GPU machine, run as its
+    dry run (tiny, fp32, the CPU provider): every file it promises, verify
+    passed, a measured fps."""
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    bin_dir = Path(sys.executable).parent
+    env = {**os.environ, "CONFIG": "tiny", "PRECISION": "fp32", "PROVIDER": "cpu", "FRAMES": "12", "OUT": str(tmp_path)}
+    env.update(ABOT=str(bin_dir / "abot-edge"), PYTHON=sys.executable)
+    out = subprocess.run(["bash", str(root / "scripts" / "gpu_check.sh")], env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr[-2000:]
+    summary = json.loads(out.stdout)
+    assert summary["verify_ok"] and summary["fps"] > 0 and summary["provider"] == "cpu"
+    for name in ("export", "verify", "bench", "gpu"):
+        assert (tmp_path / f"{name}.json").is_file(), name
