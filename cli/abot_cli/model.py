@@ -162,7 +162,9 @@ def cmd_model_info(args) -> int:
 
 def add_commands(sub) -> None:
     e = sub.add_parser("export", help="export a model package (needs the export extra)")
-    e.add_argument("--config", default=None, help="preset: tiny | small | base | large")
+    e.add_argument(
+        "--config", default=None, help="preset: tiny | small | base | edge | edge-scale (the shipped model's) | large"
+    )
     e.add_argument("--checkpoint", default=None)
     e.add_argument("--random-init", action="store_true")
     e.add_argument(

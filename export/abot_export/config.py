@@ -175,10 +175,11 @@ class ModelConfig:
         return cls(**d)
 
 
-PRESETS: dict[str, ModelConfig] = {
-    # 0.77M params (0.71M without the refiner); 112x196, 121 tokens/frame.
+# The product's presets (parameter counts: PARAM_COUNTS below, checked by the tests).
+PRODUCT_PRESETS: dict[str, ModelConfig] = {
+    # 112x196, 121 tokens/frame: tests and CPU smoke runs
     "tiny": ModelConfig(),
-    # 10.6M params (10.3M without the refiner); 126x224, 153 tokens/frame.
+    # 126x224, 153 tokens/frame
     "small": ModelConfig(
         name="small",
         img_h=126,
@@ -197,7 +198,7 @@ PRESETS: dict[str, ModelConfig] = {
         refiner_dim=64,
         refiner_heads=2,
     ),
-    # 338.5M params (335.5M without the refiner); DINOv2 ViT-B/14-like encoder, 504x280.
+    # a DINOv2 ViT-B/14-like encoder, 504x280
     "base": ModelConfig(
         name="base",
         img_h=280,
@@ -216,7 +217,7 @@ PRESETS: dict[str, ModelConfig] = {
         refiner_dim=192,
         refiner_heads=4,
     ),
-    # The bundled default model's size: 3.16M params (2.93M without the refiner), 126x224, early fusion stem.
+    # the edge size, 126x224, early fusion stem (the previous frame in the encoder's stem)
     "edge": ModelConfig(
         name="edge",
         img_h=126,
@@ -236,8 +237,8 @@ PRESETS: dict[str, ModelConfig] = {
         refiner_dim=64,
         refiner_heads=2,
     ),
-    # The paper: ViT-L/14 with 4 registers, 36-block 1024-d decoder, 16 heads,
-    # Pi3 heads: 1002.8M params, 998.0M without the refiner (paper: 996M), refiner 4.75M (paper: 4.75M).
+    # the paper: ViT-L/14 with 4 registers, 36-block 1024-d decoder, 16 heads, Pi3 heads
+    # (998.0M without the refiner, paper 996M; the refiner 4.75M, paper 4.75M)
     "large": ModelConfig(
         name="large",
         img_h=280,
@@ -261,14 +262,19 @@ PRESETS: dict[str, ModelConfig] = {
     ),
 }
 
+# the shipped model's (models/default): edge + a refiner that also corrects each step's length
+PRODUCT_PRESETS["edge-scale"] = PRODUCT_PRESETS["edge"].with_(name="edge-scale", refiner_scale=True)
+SHIPPED = "edge-scale"
 
-# edge + the coarse fused stem (an experiment: a wider motion reach for the same tokens)
-PRESETS["edge-coarse"] = PRESETS["edge"].with_(name="edge-coarse", stem_coarse=True)
+# Experiment variants: loadable (their checkpoints name them), not offered as products.
+EXPERIMENT_PRESETS: dict[str, ModelConfig] = {
+    # edge + the coarse fused stem: a wider motion reach for the same tokens
+    "edge-coarse": PRODUCT_PRESETS["edge"].with_(name="edge-coarse", stem_coarse=True),
+}
 # + an explicit correlation of the pair: tokens that say how far the image moved
-PRESETS["edge-corr"] = PRESETS["edge-coarse"].with_(name="edge-corr", stem_corr=4)
+EXPERIMENT_PRESETS["edge-corr"] = EXPERIMENT_PRESETS["edge-coarse"].with_(name="edge-corr", stem_corr=4)
 
-# + a refiner that also corrects each step's length from the window
-PRESETS["edge-scale"] = PRESETS["edge"].with_(name="edge-scale", refiner_scale=True)
+PRESETS: dict[str, ModelConfig] = {**PRODUCT_PRESETS, **EXPERIMENT_PRESETS}
 
 # Measured parameter counts (total, and without the refiner); tests rebuild each
 # preset on the meta device and assert these.

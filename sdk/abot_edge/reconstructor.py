@@ -198,7 +198,6 @@ class StreamingReconstructor:
         threads: int | None = None,
         fallback_to_cpu: bool = False,
         color: str = "rgb",
-        conf_threshold: float = 0.1,
         keep_image: bool = False,
         verify_checksums: bool = True,
         device_buffers: str | None = "auto",
@@ -221,7 +220,6 @@ class StreamingReconstructor:
         self.pose_only = pose_only
         self.dense_every = dense_every
         self.color = color
-        self.conf_threshold = conf_threshold
         self.keep_image = keep_image
         self.descriptors = descriptors
         pkg = self.package
