@@ -350,7 +350,8 @@ def test_reinit_replaces_only_the_pose_path_and_logs_collapse(tmp_path, clips):
             assert torch.equal(v, old[k]), k
     assert n_pose == info["reinit"]["tensors"] > 10
     res = compute_losses(model, clips[0], TrainConfig())
-    assert 0 <= float(res["z_rel_std"]) < 10
+    # the collapse detector: a fresh pose path reads ~0.1 here (measured); one that ignores its images ~0
+    assert 0.02 < float(res["z_rel_std"]) < 10
 
 
 def test_normalise_clip_mean_depth_one_and_sky_only_clip_kept_in_metres():

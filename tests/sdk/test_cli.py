@@ -77,7 +77,6 @@ def test_run_on_video_writes_all_outputs(tiny_package, video, tmp_path, capsys):
     assert s["frames"] == 20 and s["status"] == "completed" and s["fps"] > 0
     assert set(s["latency_ms"]) == {"encoder", "decoder_step", "dense_head", "refiner", "tracks"}
     assert s["track_refine"] == "direction"  # run's default
-    assert 0 <= s["track_steps_shrunk"] <= s["frames"]  # counted (the check itself: tests/sdk/test_tracks.py)
     ts, T = read_tum(out / "trajectory_tum.txt")
     assert len(ts) == 20 and np.all(np.diff(ts) > 0)
     np.testing.assert_allclose(ts[1] - ts[0], 1 / 15, atol=1e-3)  # container timestamps
@@ -175,7 +174,13 @@ def test_run_on_sim_writes_ground_truth_and_eval(tiny_package, tmp_path):
     est_t, _ = read_tum(out / "trajectory_tum.txt")
     assert np.array_equal(gt_t, est_t) and len(gt_t) == 15
     ev = s["eval"]
-    assert ev["model"]["n_poses"] == 15 and ev["constant_velocity"]["ate_rmse"] >= 0
+    # the constant-velocity baseline is the first true step repeated, scored like the model
+    from abot_eval.metrics import constant_velocity, evaluate
+
+    t_gt, T_gt = read_tum(out / "groundtruth_tum.txt")
+    base = evaluate(t_gt, T_gt, t_gt, constant_velocity(T_gt), "sim3", deltas=(1, 5), max_diff=1e-3)
+    assert ev["model"]["n_poses"] == 15
+    assert ev["constant_velocity"]["ate_rmse"] == pytest.approx(base["ate_rmse"]) and base["ate_rmse"] > 0
     assert (out / "trajectory.png").read_bytes()[:4] == b"\x89PNG"
 
 
