@@ -184,7 +184,7 @@ def measure_checks(
     a random keyframe at least 3 ``radius`` or 60 degrees away (a false one).
     -> ``{"true": {check: percentiles}, "false": {...}, "pairs": [...]}``."""
     from abot_devices import open_source
-    from abot_edge.loop import LoopVerifier, _median_depth, fundamental_inliers
+    from abot_edge.loop import LoopVerifier, fundamental_inliers, median_depth
     from abot_edge.se3 import inv_T, so3_log
 
     cfg = LoopConfig()
@@ -197,7 +197,7 @@ def measure_checks(
             gt = src.gt(fr.index)
             r = rec.step(fr.image, fr.t_ns * 1e-9, dense=True)
             imgs.append(np.clip(r.image * 255.0 + 0.5, 0, 255).astype(np.uint8))
-            depth.append(_median_depth(r.points_cam, r.conf))
+            depth.append(median_depth(r.points_cam, r.conf))
             T_gt.append(np.full((4, 4), np.nan) if gt is None else gt["T_world_cam"])
             if r.T_prev_cur is not None:
                 steps.append(float(np.linalg.norm(r.T_prev_cur[:3, 3])))
