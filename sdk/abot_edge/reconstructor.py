@@ -409,44 +409,10 @@ class StreamingReconstructor:
 
         T_prev_cur = dw = ds = None
         if n > 0:
-            R = svd_orthogonalize(self._rot9[0].astype(np.float64))
-            t = self._trans[0].astype(np.float64)
-            if self._ref is not None:
-                r_in = {
-                    "q": self._q,
-                    "hidden_prev": prev,
-                    "hidden": cur,
-                    "f_hist": self._f_hist,
-                    "f_valid": self._f_valid,
-                }
-                r_in["trans"] = self._trans
-                r_out = {"dw": self._dw, "f": self._f, "ds": self._ds}
-                self._ref.bind(r_in, r_out)
-                lat["refiner"] = self._ref.run()
-                dw = self._dw[0].astype(np.float64)
-                R = R @ so3_exp(dw)
-                if self._length_head:  # a refiner without the head gives ds = 0: the step stays as it is
-                    ds = float(self._ds[0, 0])
-                    t = t * np.exp(ds)
-                self._f_hist[:-1] = self._f_hist[1:]
-                self._f_valid[:-1] = self._f_valid[1:]
-                self._f_hist[-1] = self._f[0]
-                self._f_valid[-1] = 1.0
-            T_prev_cur = make_T(R, t)
+            T_prev_cur, dw, ds = self._relative_pose(prev, cur, lat)
         track_info = None
         if self.track_cfg is not None:
-            t0 = time.perf_counter()
-            tracks = klt.result() if klt is not None else None  # waits only when the graphs were quicker
-            if T_prev_cur is not None and self._track_prev is not None:
-                g_prev, z_prev, f_prev = self._track_prev
-                T_model = T_prev_cur
-                T_prev_cur, track_info = refine_step(g_prev, gray, z_prev, f_prev, T_model, self.track_cfg, tracks)
-                track_info.update(T_model=T_model, focal_px=f_prev)
-                self.stats["track_fallbacks"] += int(track_info["used"] == 0)
-                self.stats["track_steps_shrunk"] += int("length_scale" in track_info)
-            lat["tracks"] = (time.perf_counter() - t0) * 1e3
-            self._track_ms += lat["tracks"]
-            self._track_calls += 1
+            T_prev_cur, track_info = self._with_tracks(T_prev_cur, gray, klt, lat)
         step_raw = None
         if self.step_filter is not None and T_prev_cur is not None:
             T_prev_cur, step_raw = self._filter_step(T_prev_cur, track_info, timestamp)
@@ -468,24 +434,77 @@ class StreamingReconstructor:
             res.descriptor = tok[0].mean(0)
         want = not self.pose_only and (n % self.dense_every == 0 if dense is None else dense)
         if self._dense is not None and (want or self.track_cfg is not None):
-            self._dense.bind({"hidden": cur}, self._dense_out)
-            lat["dense_head"] = self._dense.run()
-            conf = 1.0 / (1.0 + np.exp(-self._conf[0]))
-            if self.track_cfg is not None:
-                # the model's own focal, fitted to its points (the confident ones)
-                focal = focal_from_points(self._points[0], conf >= 0.25 * np.median(conf))
-                self._track_prev = (gray, self._points[0][..., 2].copy(), focal)
-            if want:
-                res.points_cam = self._points[0].copy()
-                res.conf = conf
-                res.points_world = transform_points(T_world_cam, res.points_cam)
-                self.stats["dense_frames"] += 1
+            self._dense_outputs(res, cur, gray, want)
         if self.keep_image:
             res.image = frame
         self._last_ts = timestamp if timestamp is not None else self._last_ts
         self.index += 1
         self.stats["frames"] += 1
         return res
+
+    def _dense_outputs(self, res: FrameResult, cur, gray, want: bool) -> None:
+        """The dense head on this frame's hidden tokens: the point map and
+        confidence into ``res`` when wanted, and the depth and fitted focal
+        the next frame's tracks lift their corners with."""
+        self._dense.bind({"hidden": cur}, self._dense_out)
+        res.latency_ms["dense_head"] = self._dense.run()
+        conf = 1.0 / (1.0 + np.exp(-self._conf[0]))
+        if self.track_cfg is not None:
+            # the model's own focal, fitted to its points (the confident ones)
+            focal = focal_from_points(self._points[0], conf >= 0.25 * np.median(conf))
+            self._track_prev = (gray, self._points[0][..., 2].copy(), focal)
+        if want:
+            res.points_cam = self._points[0].copy()
+            res.conf = conf
+            res.points_world = transform_points(res.T_world_cam, res.points_cam)
+            self.stats["dense_frames"] += 1
+
+    def _relative_pose(self, prev, cur, lat: dict) -> tuple[np.ndarray, np.ndarray | None, float | None]:
+        """The pose head's step, corrected by the refiner (its rotation
+        residual dw and, with a length head, the log-length residual ds);
+        the refiner's feature history moves on by one frame."""
+        R = svd_orthogonalize(self._rot9[0].astype(np.float64))
+        t = self._trans[0].astype(np.float64)
+        dw = ds = None
+        if self._ref is not None:
+            r_in = {
+                "q": self._q,
+                "hidden_prev": prev,
+                "hidden": cur,
+                "f_hist": self._f_hist,
+                "f_valid": self._f_valid,
+                "trans": self._trans,
+            }
+            self._ref.bind(r_in, {"dw": self._dw, "f": self._f, "ds": self._ds})
+            lat["refiner"] = self._ref.run()
+            dw = self._dw[0].astype(np.float64)
+            R = R @ so3_exp(dw)
+            if self._length_head:  # a refiner without the head gives ds = 0: the step stays as it is
+                ds = float(self._ds[0, 0])
+                t = t * np.exp(ds)
+            self._f_hist[:-1] = self._f_hist[1:]
+            self._f_valid[:-1] = self._f_valid[1:]
+            self._f_hist[-1] = self._f[0]
+            self._f_valid[-1] = 1.0
+        return make_T(R, t), dw, ds
+
+    def _with_tracks(self, T_prev_cur, gray, klt, lat: dict) -> tuple[np.ndarray | None, dict | None]:
+        """The model's step refined by the KLT tracks (tracked beside the
+        graphs: ``klt``), with the previous frame's depth and focal."""
+        t0 = time.perf_counter()
+        tracks = klt.result() if klt is not None else None  # waits only when the graphs were quicker
+        track_info = None
+        if T_prev_cur is not None and self._track_prev is not None:
+            g_prev, z_prev, f_prev = self._track_prev
+            T_model = T_prev_cur
+            T_prev_cur, track_info = refine_step(g_prev, gray, z_prev, f_prev, T_model, self.track_cfg, tracks)
+            track_info.update(T_model=T_model, focal_px=f_prev)
+            self.stats["track_fallbacks"] += int(track_info["used"] == 0)
+            self.stats["track_steps_shrunk"] += int("length_scale" in track_info)
+        lat["tracks"] = (time.perf_counter() - t0) * 1e3
+        self._track_ms += lat["tracks"]
+        self._track_calls += 1
+        return T_prev_cur, track_info
 
     def _filter_step(self, T: np.ndarray, track_info: dict | None, timestamp: float | None) -> tuple[np.ndarray, float]:
         """The step-length filter on this frame's step: it sees the length
