@@ -234,18 +234,26 @@ def _result(n, T, rng, H=126, W=224):
     )
 
 
+def _push_moving(lc, n: int, seed: int) -> np.ndarray:
+    """Push ``n`` frames of random images moving 0.1 forward each; -> the last pose."""
+    rng = np.random.default_rng(seed)
+    T = np.eye(4)
+    for k in range(n):
+        T = T @ make_T(np.eye(3), np.r_[0, 0, 0.1])
+        lc.push(_result(k, T.copy(), rng))
+    return T
+
+
 def test_push_never_waits_for_the_worker_and_trajectory_follows_corrections(monkeypatch):
     if not (DEFAULT / "manifest.json").is_file():
         pytest.skip("no default model package")
     gate = threading.Event()
-    lc = LoopClosure(DEFAULT, LoopConfig(kf_every=2, whiten_after=4, exclude_frames=4, seq_len=1, min_score=-1.0))
+    # every candidate passes the score and the pre-check, so the worker reaches the verification that hangs
+    cfg = LoopConfig(kf_every=2, whiten_after=4, exclude_frames=4, seq_len=1, min_score=-1.0, min_f_inliers=0)
+    lc = LoopClosure(DEFAULT, cfg)
     monkeypatch.setattr(lc, "try_loop", lambda *a, **k: gate.wait())  # a verification that hangs
-    rng = np.random.default_rng(0)
-    T = np.eye(4)
     try:
-        for n in range(200):
-            T = T @ make_T(np.eye(3), np.r_[0, 0, 0.1])
-            lc.push(_result(n, T.copy(), rng))
+        T = _push_moving(lc, 200, seed=0)
         assert lc.n_frames == 200  # every frame taken while the worker is stuck
         assert lc.stats["jobs_dropped"] > 0 and lc.stats["keyframes"] == 99
         t, traj = lc.trajectory()
@@ -289,12 +297,8 @@ def test_shutdown_stops_the_verification_in_hand_within_one_model_step():
         return step(*a, **k)
 
     lc._verifier.rec.step = slow_step
-    rng = np.random.default_rng(2)
-    T = np.eye(4)
     try:
-        for n in range(40):
-            T = T @ make_T(np.eye(3), np.r_[0, 0, 0.1])
-            lc.push(_result(n, T.copy(), rng))
+        _push_moving(lc, 40, seed=2)
         assert started.wait(60), lc.stats
     finally:
         lc.close(drain=False)
