@@ -89,20 +89,19 @@ def _sequences(spec: str) -> list[tuple[str, str]]:
     return out
 
 
-def _torch_reference(model_dir, checkpoint: str | None):
+def _torch_reference(model_dir, checkpoint: str | None) -> tuple[object | None, str | None]:
     """The PyTorch model the package was exported from, for the bench's
-    baselines; or a string saying why there is none."""
+    baselines -> (model, None), or (None, why there is none)."""
     try:
-        import torch  # noqa: F401
         from abot_export.verify import reference_for
     except ImportError:
-        return "torch / export extra not installed"
+        return None, "torch / export extra not installed"
     from abot_edge.package import load_package
 
     try:
-        return reference_for(load_package(model_dir), checkpoint)
+        return reference_for(load_package(model_dir), checkpoint), None
     except ValueError as e:  # a checkpoint package without --checkpoint: no reference to time
-        return str(e)
+        return None, str(e)
 
 
 def cmd_bench(args) -> int:
@@ -112,6 +111,7 @@ def cmd_bench(args) -> int:
         return _emit(
             run_pipeline_bench(args.model, frames=args.frames, provider=args.provider, threads=args.threads), args.out
         )
+    reference, torch_note = (None, None) if args.no_torch else _torch_reference(args.model, args.checkpoint)
     res = run_bench(
         args.model,
         frames=args.frames,
@@ -121,7 +121,8 @@ def cmd_bench(args) -> int:
         warmup=args.warmup,
         torch_frames=args.torch_frames,
         heap=args.heap,
-        reference=None if args.no_torch else _torch_reference(args.model, args.checkpoint),
+        reference=reference,
+        torch_note=torch_note,
         track_refine=track_mode(getattr(args, "track_refine", None)),
     )
     return _emit(res, args.out)

@@ -91,7 +91,6 @@ def run_stream(
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    loop = loop_closure
     rec = StreamingReconstructor(
         model,
         provider=provider,
@@ -99,13 +98,13 @@ def run_stream(
         dense_every=dense_every,
         fallback_to_cpu=fallback_cpu,
         threads=threads,
-        keep_image=loop or not pose_only,
-        descriptors=loop,
+        keep_image=loop_closure or not pose_only,
+        descriptors=loop_closure,
         track_refine=track_mode(track_refine),
         step_smooth_s=step_smooth_setting(step_smooth, default="auto"),
     )
     lc = None
-    if loop:
+    if loop_closure:
         from abot_edge.loop import LoopClosure, LoopConfig
         from abot_edge.runtime import PROVIDERS
 

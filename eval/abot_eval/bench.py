@@ -92,6 +92,7 @@ def run_bench(
     heap: bool = False,
     checkpoints: int = 10,
     reference=None,
+    torch_note: str | None = None,
     track_refine: str | None = None,
 ) -> dict:
     rec = StreamingReconstructor(
@@ -148,9 +149,9 @@ def run_bench(
     if heap:
         out["python_heap_mb_along_stream"] = heap_mb
     rec.close()
-    if isinstance(reference, str):  # why there is no reference to time (said by the caller)
-        out["torch_note"] = reference
-    elif reference is not None:
+    if torch_note is not None:  # why there is no reference to time (the caller says)
+        out["torch_note"] = torch_note
+    if reference is not None:
         tr = _torch_rates(reference, data[warmup : warmup + min(torch_frames, frames)], threads, pkg.window)
         out.update(tr)
         if tr.get("torch_fps"):

@@ -94,9 +94,9 @@ class MapInserter:
     built while the graphs of frame t+1 run (numpy's sorts and onnxruntime
     release the GIL). ``put`` hands over the frame's arrays (they must not
     be written afterwards; ``FrameResult``'s are fresh per frame); at most
-    ``depth`` frames wait, then ``put`` waits: nothing is dropped. ``flush``
-    returns when every frame handed over is in the map; ``close`` flushes and
-    stops the thread. An insert that failed raises from the next call."""
+    ``depth`` frames wait, then ``put`` waits: nothing is dropped. ``close``
+    returns when every frame handed over is in the map and the thread has
+    stopped. An insert that failed raises from the next call."""
 
     def __init__(self, vmap: VoxelMap, depth: int = 2):
         import queue
@@ -131,10 +131,6 @@ class MapInserter:
         if not self._thread.is_alive():
             raise RuntimeError("MapInserter.put() after close()")
         self._q.put((points_world, conf, colors))
-
-    def flush(self) -> None:
-        self._q.join()
-        self._raise()
 
     def close(self) -> None:
         if self._thread.is_alive():

@@ -385,7 +385,7 @@ class StreamingReconstructor:
         klt = gray = None
         if self.track_cfg is not None:
             gray = to_gray_u8(frame)
-            if self._track_prev is not None and self.index > 0:
+            if self._track_prev is not None:  # None on the first frame and after a reset
                 klt = self._track_pool.submit(klt_tracks, self._track_prev[0], gray, self.track_cfg)
         lat = {"encoder": self._enc.run()}
 

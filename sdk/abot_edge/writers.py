@@ -12,6 +12,18 @@ import numpy as np
 from .se3 import rot_to_quat_xyzw
 from .trajectory import read_tum  # noqa: F401 - re-exported for writers' users
 
+TUM_HEADER = "# timestamp tx ty tz qx qy qz qw\n"
+
+
+def tum_line(T: np.ndarray, timestamp: float) -> str:
+    """``t tx ty tz qx qy qz qw`` of a camera-to-world ``T``."""
+    return f"{timestamp:.9f} " + " ".join(f"{v:.9g}" for v in (*T[:3, 3], *rot_to_quat_xyzw(T[:3, :3]))) + "\n"
+
+
+def kitti_line(T: np.ndarray) -> str:
+    """The 3x4 ``[R | t]`` row-major."""
+    return " ".join(f"{v:.9g}" for v in T[:3, :4].reshape(-1)) + "\n"
+
 
 class TrajectoryWriter:
     """TUM (``t tx ty tz qx qy qz qw``) and/or KITTI (3x4 row-major) lines."""
@@ -20,17 +32,16 @@ class TrajectoryWriter:
         self._tum = open(tum, "w", buffering=1) if tum else None  # noqa: SIM115 - closed in close()
         self._kitti = open(kitti, "w", buffering=1) if kitti else None  # noqa: SIM115
         if self._tum:
-            self._tum.write("# timestamp tx ty tz qx qy qz qw\n")
+            self._tum.write(TUM_HEADER)
         self.n = 0
 
     def write(self, T_world_cam: np.ndarray, timestamp: float) -> None:
         T = np.asarray(T_world_cam, dtype=np.float64)
         if self._tum:
-            q = rot_to_quat_xyzw(T[:3, :3])
-            self._tum.write(f"{timestamp:.9f} " + " ".join(f"{v:.9g}" for v in (*T[:3, 3], *q)) + "\n")
+            self._tum.write(tum_line(T, timestamp))
             self._tum.flush()
         if self._kitti:
-            self._kitti.write(" ".join(f"{v:.9g}" for v in T[:3, :4].reshape(-1)) + "\n")
+            self._kitti.write(kitti_line(T))
             self._kitti.flush()
         self.n += 1
 
@@ -53,14 +64,9 @@ def write_trajectory(tum: str | Path, kitti: str | Path | None, t: np.ndarray, T
     each file written under a temporary name and renamed (never half a file).
     One write per file: cheap enough to redo after every loop closure."""
     T = np.asarray(T_world_cam, dtype=np.float64)
-    tum_lines = ["# timestamp tx ty tz qx qy qz qw\n"]
-    for k in range(len(T)):
-        vals = (*T[k, :3, 3], *rot_to_quat_xyzw(T[k, :3, :3]))
-        tum_lines.append(f"{t[k]:.9f} " + " ".join(f"{v:.9g}" for v in vals) + "\n")
-    outs = [(Path(tum), "".join(tum_lines))]
+    outs = [(Path(tum), TUM_HEADER + "".join(tum_line(T[k], t[k]) for k in range(len(T))))]
     if kitti is not None:
-        rows = T[:, :3, :4].reshape(-1, 12)
-        outs.append((Path(kitti), "".join(" ".join(f"{v:.9g}" for v in r) + "\n" for r in rows)))
+        outs.append((Path(kitti), "".join(kitti_line(Tk) for Tk in T)))
     for path, text in outs:
         tmp = path.with_suffix(path.suffix + ".tmp")
         tmp.write_text(text)

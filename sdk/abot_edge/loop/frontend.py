@@ -246,7 +246,8 @@ class LoopClosure:
                 continue
             tried += 1
             self.stats["candidates"] += 1
-            matches, inl = fundamental_inliers(self._kf[kid].images[-1], kj.images[-1], self._query_features(kid))
+            feats = (self._query_features(kid), orb_features(kj.images[-1]))  # computed once for both checks
+            matches, inl = fundamental_inliers(self._kf[kid].images[-1], kj.images[-1], *feats)
             c.update(f_matches=matches, f_inliers=inl)
             if inl < cfg.min_f_inliers:
                 c["result"] = "pre-check: too few fundamental inliers"
@@ -254,7 +255,7 @@ class LoopClosure:
                 self.stats["prechecked_out"] += 1
                 continue
             verified += 1
-            edge = self.try_loop(kid, j, score)
+            edge = self.try_loop(kid, j, score, feats)
             if edge is None:
                 self._failed[j] = kid
                 c["result"] = "rejected: " + ", ".join(self.rejected[-1]["checks"]["reasons"])
@@ -282,9 +283,10 @@ class LoopClosure:
             self._qfeat = (kid, orb_features(self._kf[kid].images[-1]))
         return self._qfeat[1]
 
-    def try_loop(self, i: int, j: int, score: float = float("nan")) -> LoopEdge | None:
+    def try_loop(self, i: int, j: int, score: float = float("nan"), feats: tuple | None = None) -> LoopEdge | None:
         """Verify keyframes (i, j) with the model; on success add the edge and
-        re-optimise. Public so a caller (or a test) can propose a pair."""
+        re-optimise. Public so a caller (or a test) can propose a pair;
+        ``feats``: the two keyframes' ORB features when already computed."""
         if self._verifier is None:
             self._verifier = LoopVerifier(self.model_dir, self.cfg, self.provider, self.threads, lambda: self._abort)
         ki, kj = self._kf[i], self._kf[j]
@@ -292,7 +294,7 @@ class LoopClosure:
         if imgs_i is None or imgs_j is None:
             return None
         t0 = time.perf_counter()
-        ok, T_j_i, scale, checks = self._verifier.verify(imgs_i, imgs_j, self._step_len(), ki.depth, kj.depth)
+        ok, T_j_i, scale, checks = self._verifier.verify(imgs_i, imgs_j, self._step_len(), ki.depth, kj.depth, feats)
         self.stats["verify_ms"] += 1000 * (time.perf_counter() - t0)
         self.stats["verified"] += 1
         edge = LoopEdge(i, j, ki.frame, kj.frame, T_j_i, score, checks, scale)

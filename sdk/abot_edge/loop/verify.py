@@ -54,22 +54,26 @@ def _gray(im: np.ndarray) -> np.ndarray:
 
 
 def pnp_on_points(
-    img_a: np.ndarray, img_b: np.ndarray, points_a: np.ndarray, mask_a: np.ndarray, focal: float, reproj_px: float = 2.0
+    img_a: np.ndarray,
+    img_b: np.ndarray,
+    points_a: np.ndarray,
+    mask_a: np.ndarray,
+    focal: float,
+    reproj_px: float = 2.0,
+    feats_a=None,
+    feats_b=None,
 ) -> tuple[np.ndarray | None, dict]:
     """ORB matches a -> b, frame a's model points at a's keypoints, PnP-RANSAC
-    in b -> (T_b_a or None, {matches, inliers})."""
+    in b -> (T_b_a or None, {matches, inliers}). ``feats_*``: ``orb_features``
+    already computed."""
     import cv2
 
     H, W = points_a.shape[:2]
-    ka, da = orb_features(img_a)
-    kb, db = orb_features(img_b)
     info = {"matches": 0, "inliers": 0}
-    if da is None or db is None or len(ka) < 8 or len(kb) < 8:
+    pa, pb = ratio_matches(img_a, img_b, feats_a, feats_b)
+    if len(pa) < 8:
         return None, info
-    pairs = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(da, db, k=2)
-    good = [m[0] for m in pairs if len(m) == 2 and m[0].distance < 0.8 * m[1].distance]
-    pa = ka[[m.queryIdx for m in good]].astype(np.float64).reshape(-1, 2)
-    pb = kb[[m.trainIdx for m in good]].astype(np.float64).reshape(-1, 2)
+    pa, pb = pa.astype(np.float64), pb.astype(np.float64)
     ia = np.clip(np.round(pa - 0.5).astype(int), 0, [W - 1, H - 1])
     ok = mask_a[ia[:, 1], ia[:, 0]]
     obj, img = points_a[ia[ok, 1], ia[ok, 0]].astype(np.float64), pb[ok]
@@ -130,7 +134,7 @@ class LoopVerifier:
         if self.stop():
             raise _Stopped
 
-    def _measure(self, ctx_b: np.ndarray, img_a: np.ndarray, img_b: np.ndarray):
+    def _measure(self, ctx_b: np.ndarray, img_a: np.ndarray, img_b: np.ndarray, feats_a=None, feats_b=None):
         """Joint window (b's context, then a): the model's T_b_a, a's point map,
         PnP of a's points in b, and the window's median depths of a and b."""
         T_model, pts, conf, z_b = self.window(ctx_b, img_a)
@@ -140,7 +144,7 @@ class LoopVerifier:
         T_pnp, info = (None, {"matches": 0, "inliers": 0})
         if np.isfinite(f) and f > 0:
             pts = points_on_rays(pts[..., 2], f)
-            T_pnp, info = pnp_on_points(img_a, img_b, pts, mask, f, self.cfg.reproj_px)
+            T_pnp, info = pnp_on_points(img_a, img_b, pts, mask, f, self.cfg.reproj_px, feats_a, feats_b)
         return T_model, T_pnp, pts, conf, f, info, z_a, z_b
 
     def verify(
@@ -150,10 +154,12 @@ class LoopVerifier:
         step_len: float,
         z_stream_i: float | None = None,
         z_stream_j: float | None = None,
+        feats: tuple | None = None,
     ) -> tuple[bool, np.ndarray, float, dict]:
         """``imgs_*``: [context + 1, H, W, 3] uint8, the keyframe last;
         ``z_stream_*``: the keyframes' median depth as the stream saw them
-        (None in pose-only streams). -> (accepted, T_j_i in j's stream units,
+        (None in pose-only streams); ``feats``: the two keyframes'
+        ``orb_features`` when the caller has them. -> (accepted, T_j_i in j's stream units,
         relative scale s_i / s_j, checks).
 
         Forward: frames before j, then i: the model's T_j<-i and i's point map,
@@ -166,8 +172,9 @@ class LoopVerifier:
         window's depth of j against the stream's gives the factor into j's
         stream units, and the same for i gives the relative scale (Sim(3))."""
         cfg = self.cfg
-        Tm_j_i, Tp_j_i, pts_i, conf_i, f_i, inf_f, zf_i, zf_j = self._measure(imgs_j, imgs_i[-1], imgs_j[-1])
-        Tm_i_j, Tp_i_j, _, _, f_j, inf_b, _, zb_i = self._measure(imgs_i, imgs_j[-1], imgs_i[-1])
+        fi, fj = feats if feats is not None else (orb_features(imgs_i[-1]), orb_features(imgs_j[-1]))
+        Tm_j_i, Tp_j_i, pts_i, conf_i, f_i, inf_f, zf_i, zf_j = self._measure(imgs_j, imgs_i[-1], imgs_j[-1], fi, fj)
+        Tm_i_j, Tp_i_j, _, _, f_j, inf_b, _, zb_i = self._measure(imgs_i, imgs_j[-1], imgs_i[-1], fj, fi)
         # window units -> j's stream units (1 when the stream has no depth)
         rho_j = zf_j / z_stream_j if (zf_j and z_stream_j) else 1.0
         rho_i = zf_i / z_stream_i if (zf_i and z_stream_i) else 1.0
@@ -247,18 +254,26 @@ def fundamental_inliers(img_a: np.ndarray, img_b: np.ndarray, feats_a=None, feat
     inliers). ``feats_*``: ``orb_features`` already computed."""
     import cv2
 
+    pa, pb = ratio_matches(img_a, img_b, feats_a, feats_b)
+    if len(pa) < 8:
+        return len(pa), 0
+    F, mask = cv2.findFundamentalMat(pa, pb, cv2.FM_RANSAC, 1.0, 0.999)
+    return len(pa), int(mask.sum()) if F is not None and mask is not None else 0
+
+
+def ratio_matches(img_a, img_b, feats_a=None, feats_b=None) -> tuple[np.ndarray, np.ndarray]:
+    """ORB matches a -> b that pass the ratio test (0.8): their positions in
+    a and in b, ``[n, 2]`` float32 each (none when either frame has fewer
+    than 8 keypoints). ``feats_*``: ``orb_features`` already computed."""
+    import cv2
+
     ka, da = feats_a if feats_a is not None else orb_features(img_a)
     kb, db = feats_b if feats_b is not None else orb_features(img_b)
     if da is None or db is None or len(ka) < 8 or len(kb) < 8:
-        return 0, 0
+        return np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32)
     pairs = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(da, db, k=2)
     good = [m[0] for m in pairs if len(m) == 2 and m[0].distance < 0.8 * m[1].distance]
-    if len(good) < 8:
-        return len(good), 0
-    pa = ka[[m.queryIdx for m in good]]
-    pb = kb[[m.trainIdx for m in good]]
-    F, mask = cv2.findFundamentalMat(pa, pb, cv2.FM_RANSAC, 1.0, 0.999)
-    return len(good), int(mask.sum()) if F is not None and mask is not None else 0
+    return ka[[m.queryIdx for m in good]].reshape(-1, 2), kb[[m.trainIdx for m in good]].reshape(-1, 2)
 
 
 def orb_features(img: np.ndarray):
