@@ -16,7 +16,7 @@ import time
 import numpy as np
 from abot_edge import StreamingReconstructor
 from abot_edge.loop import LoopClosure, LoopConfig
-from abot_edge.se3 import PoseChain, make_T, relative_steps, so3_exp
+from abot_edge.se3 import PoseChain, inv_T, make_T, relative_steps, so3_exp, so3_log
 from abot_eval.metrics import evaluate
 from abot_sim import SimCamera
 
@@ -122,6 +122,12 @@ def run_loop_sequence(
                 "frame_i": e.frame_i,
                 "frame_j": e.frame_j,
                 "true_distance_m": float(np.linalg.norm(T_gt[e.frame_i][:3, 3] - T_gt[e.frame_j][:3, 3])),
+                # the loop's rotation against the true relative rotation
+                "rot_err_deg": float(
+                    np.degrees(
+                        np.linalg.norm(so3_log(e.T_j_i[:3, :3].T @ (inv_T(T_gt[e.frame_j]) @ T_gt[e.frame_i])[:3, :3]))
+                    )
+                ),
                 "ncc": e.checks["ncc"],
                 "inliers": min(e.checks["inliers_fwd"], e.checks["inliers_bwd"]),
             }

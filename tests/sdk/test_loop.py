@@ -353,7 +353,10 @@ def test_loop_closure_cuts_drift_on_a_revisiting_sequence(noisy_loop_run):
     r = noisy_loop_run
     assert r["revisits"] > 50 and r["backend"]["accepted"] >= 1
     assert r["lc"]["ate_rmse"] <= 0.7 * r["raw"]["ate_rmse"], (r["raw"], r["lc"])
-    assert all(e["true_distance_m"] < 2.0 for e in r["loops"])  # every accepted loop is a true revisit
+    # every accepted loop is a true revisit, by the criterion of _true_revisit: the place seen from at most
+    # 3 m further along the path (the loop scene is ~25 m across; 291 <-> 27 is 1.6 m apart, measured), the
+    # loop's rotation within 5 deg of the truth (a false pair is tens of degrees off)
+    assert all(e["true_distance_m"] < 3.0 and e["rot_err_deg"] < 5.0 for e in r["loops"]), r["loops"]
 
 
 def test_an_injected_wrong_candidate_is_rejected(noisy_loop_run):

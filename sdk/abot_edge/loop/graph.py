@@ -1,5 +1,5 @@
 """The keyframe pose graph (GTSAM, Pose3 or Similarity3), solved in a child
-interpreter (``python -m abot_edge.loop.graph --graph-worker``): GTSAM keeps
+interpreter (``python -m abot_edge.loop --graph-worker``): GTSAM keeps
 the GIL while it solves."""
 
 from __future__ import annotations
@@ -142,7 +142,7 @@ class _GraphProcess:
         import sys
 
         self.p = subprocess.Popen(
-            [sys.executable, "-m", "abot_edge.loop.graph", "--graph-worker"],
+            [sys.executable, "-m", "abot_edge.loop", "--graph-worker"],
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
         )
@@ -198,7 +198,3 @@ def _graph_worker_main() -> None:
         data = pickle.dumps(res, protocol=pickle.HIGHEST_PROTOCOL)
         out.write(struct.pack("<Q", len(data)) + data)
         out.flush()
-
-
-if __name__ == "__main__" and "--graph-worker" in __import__("sys").argv:
-    _graph_worker_main()
