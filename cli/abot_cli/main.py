@@ -9,9 +9,9 @@ import sys
 
 from abot_edge.errors import AbotEdgeError
 
-from . import evaluate, model, run, serial, sim, train
+from . import evaluate, model, recipe, run, serial, sim, train
 
-COMMAND_GROUPS = (run, model, train, sim, evaluate, serial)
+COMMAND_GROUPS = (run, model, train, recipe, sim, evaluate, serial)
 
 
 def build_parser() -> argparse.ArgumentParser:

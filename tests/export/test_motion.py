@@ -11,16 +11,8 @@ from abot_export.config import get_config
 from abot_export.geometry import make_T, so3_exp
 from abot_export.model import build_model
 from abot_export.train.data import SimClips
-from abot_export.train.motion import (
-    MotionConfig,
-    MotionProbe,
-    _cat_clips,
-    fit_motion,
-    flow_targets,
-    motion_losses,
-    pose_targets,
-)
-from abot_export.train.trainer import make_model
+from abot_export.train.motion import MotionProbe, flow_targets, motion_losses, pose_targets
+from abot_export.train.trainer import TrainConfig, _cat_clips, fit, make_model
 
 CFG = get_config("tiny").with_(stem_prev=True, window=4)
 
@@ -95,16 +87,15 @@ def test_probe_learns_motion_on_a_fixed_batch():
     probe = MotionProbe(CFG.enc_dim, CFG.grid_h, CFG.grid_w)
     data = SimClips(CFG.img_w, CFG.img_h, 3, seed_base=5)
     batch = _cat_clips([data.next_clip() for _ in range(2)])
-    mc = MotionConfig()
     opt = torch.optim.Adam(list(model.encoder.parameters()) + list(probe.parameters()), lr=2e-3)
-    first = motion_losses(model, probe, batch, mc)
+    first = motion_losses(model, probe, batch)
     assert abs(float(first["flow_epe_px"]) - float(first["flow_zero_px"])) < 1e-4  # flow readout starts at zero
     for _ in range(40):
-        res = motion_losses(model, probe, batch, mc)
+        res = motion_losses(model, probe, batch)
         opt.zero_grad()
         res["loss"].backward()
         opt.step()
-    res = motion_losses(model, probe, batch, mc)
+    res = motion_losses(model, probe, batch)
     assert float(res["loss"]) < 0.5 * float(first["loss"])
     assert float(res["flow_epe_px"]) < 0.9 * float(res["flow_zero_px"])  # measured 0.80
 
@@ -113,18 +104,19 @@ def test_stage_p_trains_only_the_encoder_resumes_and_hands_over(tmp_path):
     model = build_model(CFG, seed=0)
     before = {k: v.clone() for k, v in model.state_dict().items()}
     data = SimClips(CFG.img_w, CFG.img_h, 3, seed_base=7)
-    mc = MotionConfig(steps=3, clips=2, clip_len=3, warmup=1, ckpt_every=5, log_every=1)
-    assert fit_motion(model, mc, data, tmp_path, progress=False, stop_at=2) == 2  # checkpointed at the stop
+    tc = TrainConfig.for_stage("P", steps=3, batch=2, clip_len=3, warmup=1, ckpt_every=5, log_every=1)
+    assert (tc.lr, tc.w_flow) == (5e-4, 1.0)  # the stage's own defaults
+    assert fit(model, tc, data, tmp_path, progress=False, stop_at=2).step == 2  # checkpointed at the stop
     after = model.state_dict()
     changed = {k for k in after if not torch.equal(after[k], before[k])}
     assert changed and all(k.startswith("encoder.") for k in changed), sorted(changed)[:5]
     # resume continues the count and the same data stream
     model2 = build_model(CFG, seed=1)
     data2 = SimClips(CFG.img_w, CFG.img_h, 3, seed_base=7)
-    assert fit_motion(model2, mc, data2, tmp_path, progress=False) == 3
+    assert fit(model2, tc, data2, tmp_path, progress=False).step == 3
     logs = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in logs] == [1, 2, 3]
-    assert all(np.isfinite(r["loss"]) for r in logs)
+    assert all(np.isfinite(r["loss"]) and r["probe_flow_zero_px"] > 0 for r in logs)
     state = json.loads((tmp_path / "last" / "state.json").read_text())
     assert state["step"] == 3 and state["data"]["k"] >= 1
     # stage I starts from the EMA encoder, with every other module as initialised
@@ -138,7 +130,9 @@ def test_stage_p_trains_only_the_encoder_resumes_and_hands_over(tmp_path):
 def test_stage_p_refuses_a_config_without_early_fusion(tmp_path):
     cfg = get_config("tiny")
     with pytest.raises(ValueError, match="early-fusion"):
-        fit_motion(build_model(cfg, seed=0), MotionConfig(steps=1), SimClips(cfg.img_w, cfg.img_h, 3), tmp_path)
+        fit(build_model(cfg, seed=0), TrainConfig.for_stage("P", steps=1), SimClips(cfg.img_w, cfg.img_h, 3), tmp_path)
+    with pytest.raises(ValueError, match="has weight 0"):
+        TrainConfig(stage="P")
 
 
 def test_stage_one_keeps_the_probes_as_an_auxiliary_loss(tmp_path):
@@ -146,7 +140,8 @@ def test_stage_one_keeps_the_probes_as_an_auxiliary_loss(tmp_path):
 
     data = SimClips(CFG.img_w, CFG.img_h, 3, seed_base=9)
     p_dir = tmp_path / "p"
-    fit_motion(build_model(CFG, seed=0), MotionConfig(steps=1, clips=1, clip_len=3, warmup=1), data, p_dir, False)
+    tc_p = TrainConfig.for_stage("P", steps=1, batch=1, clip_len=3, warmup=1)
+    fit(build_model(CFG, seed=0), tc_p, data, p_dir, progress=False)
     model, _ = make_model(CFG, str(p_dir / "last"), None, 0)
     tc = TrainConfig(stage="I", steps=2, lr=1e-3, warmup=1, clip_len=3, w_flow=0.1, log_every=1, ckpt_every=1)
     clips = SimClips(CFG.img_w, CFG.img_h, 3, seed_base=10)
@@ -183,21 +178,22 @@ def test_stage_p_cli_draws_the_mix_it_is_given(tmp_path, monkeypatch):
     """``train --stage P --mix M``: the motion pretraining's clips come from M
     (e.g. varied-speed drives for the street flow), at the given rate
     and strides."""
-    import abot_export.train.motion as motion
+    import abot_export.train.trainer as trainer
     from abot_cli import main
     from abot_export.train.data import MIXES
 
     seen = {}
 
-    def fake_fit(model, mc, data, out, stop_at=None, probe_init=None):
-        seen.update(data=data, mc=mc)
-        return 0
+    def fake_fit(model, tc, data, out, **kw):
+        seen.update(data=data, tc=tc)
+        return type("T", (), {"step": 0})()
 
-    monkeypatch.setattr(motion, "fit_motion", fake_fit)
+    monkeypatch.setattr(trainer, "fit", fake_fit)
     args = ["train", "--config", "edge", "--stage", "P", "--steps", "3", "--mix", "varied-heavy"]
     args += ["--sim-fps", "30", "--interval", "1,4", "--data", "sim:7", "--out", str(tmp_path / "p")]
     assert main(args) == 0
     data = seen["data"]
     assert data.mix == MIXES["varied-heavy"] and data.mix != MIXES["synthetic"]
     assert data.interval == (1, 4) and data.fps == 30.0 and data.seed_base == 7
-    assert seen["mc"].steps == 3
+    tc = seen["tc"]
+    assert tc.steps == 3 and tc.stage == "P" and (tc.batch, tc.clip_len, tc.w_flow) == (8, 4, 1.0)

@@ -197,36 +197,42 @@ def test_stage_three_changes_only_the_conf_branch(tmp_path, clips):
     tr.train_step([clips[0]])
     changed = {n for n, p in model.named_parameters() if not torch.equal(p, before[n])}
     assert changed and all(n.startswith(("conf_decoder.", "conf_head.")) for n in changed)
-    groups = trainable(build_model(CFG), "II")
+    groups = trainable(build_model(CFG), TrainConfig(stage="II"))
     assert set(groups) == {"main", "refiner"}
 
 
-def test_refiner_only_trains_the_refiner_alone(tmp_path, clips):
-    model = build_model(CFG.with_(refiner_scale=True), seed=0)
-    before = {n: p.detach().clone() for n, p in model.named_parameters()}
-    tr = Trainer(model, TrainConfig(stage="II", steps=5, lr=1e-3, warmup=1, refiner_only=True, w_len_rel=1.0), tmp_path)
+def test_a_stage_narrowed_to_parts_trains_only_them(tmp_path, clips):
+    """``trains`` / ``frozen`` (train --train / --freeze): the refiner alone,
+    its step-length head alone, the stage less the pose path; a part the
+    config lacks and a probe loss on a frozen encoder are clear errors."""
+
+    def changed_by(tc):
+        model = build_model(CFG.with_(refiner_scale=True), seed=0)
+        before = {n: p.detach().clone() for n, p in model.named_parameters()}
+        tr = Trainer(model, tc, tmp_path / str(len(list(tmp_path.iterdir()))))
+        for _ in range(2):
+            tr.train_step([clips[0]])
+        return tr, {n for n, p in model.named_parameters() if not torch.equal(p, before[n])}
+
+    base = dict(stage="II", steps=5, lr=1e-3, lr_refiner=1e-3, warmup=1, w_len_rel=1.0)
+    tr, changed = changed_by(TrainConfig(**base, trains="refiner"))
     assert tr.group_names == ["refiner"]
-    for _ in range(2):
-        tr.train_step([clips[0]])
-    changed = {n for n, p in model.named_parameters() if not torch.equal(p, before[n])}
     assert any(n.startswith("refiner.phi_s.") for n in changed)
     assert changed and all(n.startswith("refiner.") for n in changed)
-    model = build_model(CFG.with_(refiner_scale=True), seed=0)
-    before = {n: p.detach().clone() for n, p in model.named_parameters()}
-    tc = TrainConfig(stage="II", steps=5, lr=1e-3, warmup=1, refiner_only=True, length_only=True, w_len_rel=1.0)
-    tr = Trainer(model, tc, tmp_path / "len")
-    for _ in range(2):
-        tr.train_step([clips[0]])
-    changed = {n for n, p in model.named_parameters() if not torch.equal(p, before[n])}
+    _, changed = changed_by(TrainConfig(**base, trains="length-head"))
     assert changed and all(n.startswith(("refiner.phi_l.", "refiner.phi_s.")) for n in changed)
-    with pytest.raises(ValueError, match="step-length head"):
-        trainable(build_model(CFG), "II", refiner_only=True, length_only=True)
-    with pytest.raises(ValueError, match="refiner_only run"):
-        TrainConfig(stage="II", length_only=True)
-    with pytest.raises(ValueError, match="stage II"):
-        TrainConfig(stage="I", refiner_only=True)
-    with pytest.raises(ValueError, match="w_flow"):
-        TrainConfig(stage="II", refiner_only=True, w_flow=0.1)
+    _, changed = changed_by(TrainConfig(**base, frozen="pose-path,refiner"))
+    assert any(n.startswith("encoder.") for n in changed) and any(n.startswith("point_head.") for n in changed)
+    assert not any(n.startswith(("pose_head.", "camera_decoder.", "camera_token", "refiner.")) for n in changed)
+    assert not any(n.startswith(("conf_decoder.", "conf_head.")) for n in changed)  # the stage's own frozen part
+    with pytest.raises(ValueError, match="no parameter"):
+        trainable(build_model(CFG), TrainConfig(**base, trains="length-head"))
+    with pytest.raises(ValueError, match="keeps fixed"):
+        trainable(build_model(CFG), TrainConfig(**{**base, "w_flow": 0.1}, trains="refiner"))
+    with pytest.raises(ValueError, match="sums no"):
+        TrainConfig(stage="III", w_len=0.2)
+    with pytest.raises(ValueError, match="unknown training options"):
+        TrainConfig.for_stage("II", refiner_only=True)
 
 
 def test_two_process_ddp_equals_single_process_doubled_batch(tmp_path, clips):
@@ -423,10 +429,10 @@ def test_conf_target_with_a_per_frame_scale_ignores_the_frames_metric_scale():
 
 
 def test_train_cli_grows_a_scale_refiner_and_trains_it_alone(tmp_path, monkeypatch, capsys):
-    """`train --config edge-scale --extend --refiner-only --mix with-real-varied`:
+    """`train --config edge-scale --extend --train refiner --mix with-real-varied`:
     the checkpoint grows the length head, the trainer is told to train the
     refiner alone on the mix with recorded and varied-speed trajectories; a
-    refiner-only stage I is a clear error."""
+    loss the stage does not sum is a clear error."""
     import abot_export.train.trainer as trainer
     from abot_cli import main
     from abot_export.checkpoint import save_checkpoint
@@ -445,39 +451,34 @@ def test_train_cli_grows_a_scale_refiner_and_trains_it_alone(tmp_path, monkeypat
     from abot_export import config
 
     monkeypatch.setitem(config.PRESETS, "tiny-scale", get_config("tiny").with_(window=4, refiner_scale=True))
-    args = [*base, "--config", "tiny-scale", "--extend", "--stage", "II", "--refiner-only", "--mix", "with-real-varied"]
+    args = [
+        *base,
+        "--config",
+        "tiny-scale",
+        "--extend",
+        "--stage",
+        "II",
+        "--train",
+        "refiner",
+        "--mix",
+        "with-real-varied",
+    ]
     assert main([*args, "--lr-refiner", "1e-4"]) == 0
-    assert seen["tc"].refiner_only and seen["model"].cfg.refiner_scale and seen["tc"].lr_refiner == 1e-4
+    assert seen["tc"].trains == ("refiner.",) and seen["model"].cfg.refiner_scale and seen["tc"].lr_refiner == 1e-4
     assert seen["data"].mix == MIXES["with-real-varied"]
     assert ("street", "drive-varied") in seen["data"].mix and ("street", "drive") in seen["data"].mix
-    assert main([*base, "--stage", "I", "--refiner-only"]) == 2
-    assert "refiner_only" in capsys.readouterr().err
+    assert main([*base, "--stage", "III", "--w-len", "0.2"]) == 2
+    assert "sums no" in capsys.readouterr().err
 
 
-def _sevenscenes_folder(root, n=14):
-    """A 7-Scenes folder (colour, depth in mm, poses) rendered at 4:3, 320x240."""
-    import cv2
-    from abot_sim import SimCamera
-
-    cam = SimCamera("room", "handheld", n_frames=n, width=80, height=60, seed=5, fps=30.0)
-    root.mkdir(parents=True)
-    np.savetxt(root / "camera-intrinsics.txt", cam.K)
-    for i in range(n):
-        f = cam.frame_with_gt(i)
-        cv2.imwrite(str(root / f"frame-{i:06d}.color.png"), cv2.cvtColor(f["image"], cv2.COLOR_RGB2BGR))
-        cv2.imwrite(str(root / f"frame-{i:06d}.depth.png"), np.round(f["depth"] * 1000).astype(np.uint16))
-        np.savetxt(root / f"frame-{i:06d}.pose.txt", f["T_world_cam"])
-    return root, cam
-
-
-def test_real_clips_fit_frames_depth_and_intrinsics_as_the_sdk_does(tmp_path):
+def test_real_clips_fit_frames_depth_and_intrinsics_as_the_sdk_does(tmp_path, sevenscenes_folder):
     """A 4:3 recording fitted to a 56x32 input (cover: scale, centre-crop):
     the image equals the SDK's fit of the same frame, and the fitted depth
     and intrinsics still lift pixels onto the same 3-D points."""
     from abot_edge.preprocess import fit_to
     from abot_export.train.real import RealClips
 
-    root, cam = _sevenscenes_folder(tmp_path / "s")
+    root, cam = sevenscenes_folder(tmp_path / "s")
     rc = RealClips([f"{root}@0:12"], 56, 32, clip_len=4, interval=(1, 1), base_fps=30.0, rng_seed=1)
     clip = rc.next_clip()
     assert clip["images"].shape == (1, 4, 3, 32, 56) and clip["depth"].shape == (1, 4, 32, 56)
@@ -497,10 +498,10 @@ def test_real_clips_fit_frames_depth_and_intrinsics_as_the_sdk_does(tmp_path):
     assert any(np.allclose(clip["T_world_cam"][0, 0].numpy(), T[i]) for i in range(12))
 
 
-def test_mixed_stream_draws_its_share_and_resumes_exactly(tmp_path):
+def test_mixed_stream_draws_its_share_and_resumes_exactly(tmp_path, sevenscenes_folder):
     from abot_export.train.real import Augment, Mixed, RealClips
 
-    root, _ = _sevenscenes_folder(tmp_path / "s")
+    root, _ = sevenscenes_folder(tmp_path / "s")
 
     def make():
         sim = SimClips(56, 32, 3, seed_base=80, seqs_live=1, frames_per_seq=10, fov=(50, 90), hold=0.5)
@@ -543,13 +544,13 @@ def test_sim_field_of_view_is_drawn_per_sequence_from_its_seed():
     assert all(45 <= h <= 100 for h in hfov)
 
 
-def test_train_cli_mixes_real_recordings(tmp_path, monkeypatch, capsys):
+def test_train_cli_mixes_real_recordings(tmp_path, monkeypatch, capsys, sevenscenes_folder):
     import abot_export.train.trainer as trainer
     from abot_cli import main
     from abot_export.checkpoint import save_checkpoint
     from abot_export.train.real import Mixed
 
-    root, _ = _sevenscenes_folder(tmp_path / "s")
+    root, _ = sevenscenes_folder(tmp_path / "s")
     save_checkpoint(build_model(CFG, seed=0), tmp_path / "m.safetensors")
     seen = {}
     monkeypatch.setattr(

@@ -13,54 +13,28 @@ simulator knows it exactly. Stage P supervises it densely:
 * the relative pose (axis-angle and depth-normalised translation) read out of a
   coarse 3x4 pooling of the patch tokens by a small MLP.
 
-Only the encoder and these probes train; the probes are thrown away after
-(``probe.safetensors`` beside the checkpoint), the encoder goes on into stage I
-(``abot-edge train --stage I --init DIR``). The pairs cost one encoder pass
-each (~33 pairs/s on one core of this CPU against ~6 for the full model).
+Stage P is a stage of the one training loop (``trainer.STAGES["P"]``: the
+encoder and these probes train, clips of 4, 8 a step). The probes are kept
+beside the checkpoint (``probe.safetensors``) for an auxiliary loss later
+(``w_flow``); the encoder goes on into stage I (``abot-edge train --stage I
+--init DIR``). The pairs cost one encoder pass each (~33 pairs/s on one core
+of this CPU against ~6 for the full model).
 """
 
 from __future__ import annotations
-
-import json
-import logging
-import time
-from dataclasses import asdict, dataclass
-from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..checkpoint import load_checkpoint, save_checkpoint
 from ..geometry import so3_log
 from ..model import ABotRecon
 from .losses import gt_pairs
-from .state import fresh_dir, load_optim_files, lr_at, optim_files, swap_in
-
-log = logging.getLogger(__name__)
 
 SUB = 2  # flow cells per patch side
 ROT_UNIT = 0.01  # rad: the losses' unit for rotation (~0.6 deg)
 TRANS_UNIT = 0.01  # of the mean depth: the losses' unit for translation
 FLOW_MAX = 4.0  # patches: larger flows (near geometry in a fast drive) are not supervised
-
-
-@dataclass(frozen=True)
-class MotionConfig:
-    steps: int = 3000
-    lr: float = 5e-4
-    lr_min: float = 1e-6
-    warmup: int = 100
-    weight_decay: float = 0.05
-    clips: int = 8  # clips per step; each gives clip_len - 1 adjacent pairs
-    clip_len: int = 4
-    w_flow: float = 1.0
-    w_rot: float = 1.0
-    w_trans: float = 1.0
-    ema: float = 0.998
-    grad_clip: float = 1.0
-    log_every: int = 10
-    ckpt_every: int = 100
 
 
 class MotionProbe(nn.Module):
@@ -152,12 +126,12 @@ def pose_targets(depth, T_world_cam) -> tuple[torch.Tensor, torch.Tensor]:
     return so3_log(T[:, :3, :3]).float(), (T[:, :3, 3] / mean[:, None]).float()
 
 
-def motion_losses(model: ABotRecon, probe: MotionProbe, batch: dict, mc: MotionConfig) -> dict[str, torch.Tensor]:
-    """Stage P: encode frames 1..S-1 of each clip (with their predecessors) and read the motion out."""
+def motion_losses(model: ABotRecon, probe: MotionProbe, batch: dict) -> dict[str, torch.Tensor]:
+    """Stage P's terms: encode frames 1..S-1 of each clip (with their predecessors) and read the motion out."""
     images = batch["images"]  # [B, S, 3, H, W]
     cur, prev = images[:, 1:].flatten(0, 1), images[:, :-1].flatten(0, 1)
     tokens = model.encode(cur, images_prev=prev)  # [N, P, C]
-    return probe_losses(probe, tokens, batch, model.cfg.patch, mc.w_flow, mc.w_rot, mc.w_trans)
+    return probe_losses(probe, tokens, batch, model.cfg.patch)
 
 
 def probe_losses(
@@ -186,122 +160,3 @@ def probe_losses(
         "rot_err_deg": rot_err,  # pose probe
         "rot_mean_deg": rot_mean,  # ... of predicting the batch's mean motion: the collapse level
     }
-
-
-def _cat_clips(clips: list[dict]) -> dict[str, torch.Tensor]:
-    return {k: torch.cat([c[k] for c in clips], dim=0) for k in clips[0]}
-
-
-def fit_motion(
-    model: ABotRecon,
-    mc: MotionConfig,
-    data,
-    out_dir: str | Path,
-    progress: bool = True,
-    stop_at: int | None = None,
-    probe_init: str | Path | None = None,
-) -> int:
-    """Train the encoder (and the probes) for ``mc.steps`` steps (or until
-    ``stop_at``, on the same schedule), resuming from ``out_dir/last``.
-    Writes ``last/{model,ema,probe,optim}.safetensors`` + ``state.json``
-    (the same layout stage I reads with ``--init``) and
-    ``metrics.jsonl``. Returns the step reached."""
-    from safetensors.torch import load_file, save_file
-
-    if not model.cfg.stem_prev:
-        raise ValueError(
-            f"stage P needs an early-fusion config (stem_prev=True, e.g. --config edge); {model.cfg.name!r} encodes "
-            "each frame alone, so the motion is not observable in its patch tokens"
-        )
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    cfg = model.cfg
-    probe = MotionProbe(cfg.enc_dim, cfg.grid_h, cfg.grid_w)
-    if probe_init is not None and Path(probe_init).is_file():  # continuing an earlier stage P (--init DIR)
-        probe.load_state_dict(load_file(str(probe_init)))
-    model.train()
-    for n, p in model.named_parameters():
-        p.requires_grad_(n.startswith("encoder."))
-    params = [p for p in model.encoder.parameters()] + list(probe.parameters())
-    opt = torch.optim.AdamW(params, lr=mc.lr, weight_decay=mc.weight_decay, betas=(0.9, 0.95))
-    ema = {n: p.detach().clone() for n, p in model.encoder.named_parameters()}
-    step = 0
-    last = out / "last"
-    if (last / "state.json").is_file():
-        st = json.loads((last / "state.json").read_text())
-        m, _ = load_checkpoint(last / "model.safetensors")
-        model.load_state_dict(m.state_dict())
-        probe.load_state_dict(load_file(str(last / "probe.safetensors")))
-        e, _ = load_checkpoint(last / "ema.safetensors")
-        ema = {n: p.detach().clone() for n, p in e.encoder.named_parameters()}
-        load_optim_files(opt, st["optimizer"], load_file(str(last / "optim.safetensors")))
-        if hasattr(data, "load_state") and st.get("data"):
-            data.load_state(st["data"])
-        step = st["step"]
-        log.info("stage P resumed at step %d", step)
-
-    def save():
-        tmp = fresh_dir(out / ".last.tmp")
-        extra = {"step": step, "stage": "P"}
-        save_checkpoint(model, tmp / "model.safetensors", extra=extra)
-        raw = {n: p.detach().clone() for n, p in model.encoder.named_parameters()}
-        with torch.no_grad():
-            for n, p in model.encoder.named_parameters():
-                p.copy_(ema[n])
-            save_checkpoint(model, tmp / "ema.safetensors", extra={**extra, "ema": mc.ema})
-            for n, p in model.encoder.named_parameters():
-                p.copy_(raw[n])
-        save_file({k: v.contiguous() for k, v in probe.state_dict().items()}, str(tmp / "probe.safetensors"))
-        tensors, opt_meta = optim_files(opt)
-        save_file(tensors, str(tmp / "optim.safetensors"))
-        state = {
-            "step": step,
-            "stage": "P",
-            "motion_config": asdict(mc),
-            "model_config": cfg.to_dict(),
-            "optimizer": opt_meta,
-            "data": data.state() if hasattr(data, "state") else {},
-        }
-        (tmp / "state.json").write_text(json.dumps(state, indent=1))
-        swap_in(tmp, last)
-
-    bar = None
-    if progress:
-        try:
-            from tqdm import tqdm
-
-            bar = tqdm(total=mc.steps, initial=step, desc="train stage P", unit="step")
-        except ImportError:
-            bar = None
-    t0 = time.perf_counter()
-    with open(out / "metrics.jsonl", "a") as mlog:
-        end = mc.steps if stop_at is None else min(mc.steps, stop_at)
-        while step < end:
-            for g in opt.param_groups:
-                g["lr"] = lr_at(step, mc, mc.lr)  # the trainer's warm-up + cosine
-            batch = _cat_clips([data.next_clip() for _ in range(mc.clips)])
-            res = motion_losses(model, probe, batch, mc)
-            opt.zero_grad(set_to_none=True)
-            res["loss"].backward()
-            gn = float(torch.nn.utils.clip_grad_norm_(params, mc.grad_clip))
-            opt.step()
-            with torch.no_grad():
-                for n, p in model.encoder.named_parameters():
-                    ema[n].lerp_(p.detach(), 1 - mc.ema)
-            step += 1
-            if step % mc.log_every == 0 or step == mc.steps:
-                logs = {k: round(float(v), 5) for k, v in res.items()}
-                logs.update(grad_norm=gn, lr=opt.param_groups[0]["lr"], step=step)
-                logs["elapsed_s"] = round(time.perf_counter() - t0, 1)
-                mlog.write(json.dumps(logs) + "\n")
-                mlog.flush()
-            if bar is not None:
-                bar.update(1)
-                bar.set_postfix(epe=f"{float(res['flow_epe_px']):.2f}", rot=f"{float(res['rot_err_deg']):.2f}")
-            if step % mc.ckpt_every == 0 or step == end:
-                save()
-    if bar is not None:
-        bar.close()
-    for p in model.parameters():
-        p.requires_grad_(True)
-    return step

@@ -1,5 +1,4 @@
-"""What both training loops share (``trainer.Trainer`` and ``motion.fit_motion``):
-the learning-rate schedule, optimizer state as safetensors + JSON, and
+"""The training loop's plumbing: the learning-rate schedule, optimizer state as safetensors + JSON, and
 checkpoint folders that a crash never leaves half-written."""
 
 from __future__ import annotations

@@ -1,5 +1,7 @@
-"""Trainer: stages I-III, AdamW + warm-up/cosine, EMA, grad clip, bf16 on GPU,
-resumable safetensors checkpoints, JSONL metrics, DDP through torchrun."""
+"""The one training loop: stages P and I-III as data (``STAGES``: which
+parameters train, which losses apply), AdamW + warm-up/cosine, EMA, grad
+clip, bf16 on GPU, resumable safetensors checkpoints, JSONL metrics, DDP
+through torchrun."""
 
 from __future__ import annotations
 
@@ -8,6 +10,7 @@ import logging
 import os
 import time
 from dataclasses import asdict, dataclass
+from dataclasses import fields as dataclass_fields
 from pathlib import Path
 
 import torch
@@ -20,16 +23,95 @@ from . import losses as L
 from .state import fresh_dir, load_optim_files, lr_at, optim_files, swap_in
 
 log = logging.getLogger(__name__)
-STAGES = ("I", "II", "III")
+
 CONF_BRANCH = ("conf_decoder.", "conf_head.")
 LENGTH_HEAD = ("refiner.phi_l.", "refiner.phi_s.")
+POSE_PATH = ("camera_token", "camera_decoder.", "camera_head.", "pose_head.")
+# names for groups of parameters, for ``trains`` / ``frozen`` (``train --train`` / ``--freeze``)
+PARTS: dict[str, tuple[str, ...]] = {
+    "all": ("",),
+    "encoder": ("encoder.",),
+    "pose-path": POSE_PATH,
+    "refiner": ("refiner.",),
+    "length-head": LENGTH_HEAD,
+    "conf-branch": CONF_BRANCH,
+}
+# a loss term -> the TrainConfig field that weighs it
+WEIGHTS = {
+    "pose": "w_pose",
+    "pts": "w_pts",
+    "normal": "w_normal",
+    "smooth": "w_smooth",
+    "len": "w_len",
+    "len_rel": "w_len_rel",
+    "flow": "w_flow",
+    "conf": "w_conf",
+}
+
+
+@dataclass(frozen=True)
+class Stage:
+    """A training stage as data: which parameters train (name prefixes; ``""``
+    is every parameter), which of them stay fixed, which take the second
+    learning rate, and which loss terms it may sum (each times its weight in
+    ``TrainConfig``; a weight of 0 leaves its term out)."""
+
+    name: str
+    trains: tuple[str, ...]
+    frozen: tuple[str, ...] = ()
+    own_lr: tuple[str, ...] = ()  # on ``lr_refiner``
+    losses: tuple[str, ...] = ()
+    refine: bool = True  # forward through the refiner
+    pairs: bool = False  # encode (frame, predecessor) pairs only: the motion probes' stage
+    defaults: tuple[tuple[str, object], ...] = ()  # TrainConfig fields this stage starts from
+
+
+STAGES: dict[str, Stage] = {
+    # motion pretraining of the early-fusion encoder (see .motion)
+    "P": Stage(
+        "P",
+        trains=("encoder.",),
+        losses=("flow",),
+        refine=False,
+        pairs=True,
+        defaults=(("w_flow", 1.0), ("clip_len", 4), ("batch", 8), ("lr", 5e-4), ("ema", 0.998)),
+    ),
+    # the paper's stages: I all but the refiner and the confidence branch,
+    # II adds the refiner (its own lr), III the confidence branch alone
+    "I": Stage(
+        "I",
+        trains=("",),
+        frozen=("refiner.", *CONF_BRANCH),
+        losses=("pose", "pts", "normal", "len", "len_rel", "flow"),
+        refine=False,
+    ),
+    "II": Stage(
+        "II",
+        trains=("",),
+        frozen=CONF_BRANCH,
+        own_lr=("refiner.",),
+        losses=("pose", "pts", "normal", "smooth", "len", "len_rel", "flow"),
+    ),
+    "III": Stage("III", trains=CONF_BRANCH, losses=("conf",)),
+}
+
+
+def prefixes(spec) -> tuple[str, ...]:
+    """``"refiner,pose_head."`` or a sequence of names -> parameter-name
+    prefixes: a name of PARTS stands for its prefixes, anything else is a prefix."""
+    items = [x.strip() for x in spec.split(",")] if isinstance(spec, str) else list(spec)
+    out: list[str] = []
+    for x in items:
+        if x:
+            out.extend(PARTS.get(x, (x,)))
+    return tuple(out)
 
 
 @dataclass(frozen=True)
 class TrainConfig:
     stage: str = "I"
     steps: int = 1000
-    lr: float = 1e-4  # peak; stage II: the rest of the model (the paper's 2e-5 at fine-tune scale)
+    lr: float = 3e-4  # peak; stage II: the rest of the model (the paper's 2e-5 at fine-tune scale)
     lr_refiner: float = 2.5e-4  # stage II: the new refiner (paper: 5e-5 vs 2e-5, the same 2.5x)
     lr_min: float = 1e-6
     warmup: int = 100
@@ -46,12 +128,12 @@ class TrainConfig:
     w_pts: float = 0.5
     w_normal: float = 0.1
     w_conf: float = 1.0
+    w_flow: float = 0.0  # > 0: stage P's motion probes on the encoder tokens (an auxiliary loss after P)
     conf_tau: float = 0.1  # stage III: a pixel is 'confident' when its relative point error is below this
     conf_align: bool = False  # stage III: that error after one median depth scale per frame
     adjacent_only: bool = False  # the ablation without composition
-    refiner_only: bool = False  # stage II: train the refiner alone (the rest frozen, its conf branch kept)
-    length_only: bool = False  # stage II: of the refiner, only its step-length head (phi_l, phi_s) trains
-    w_flow: float = 0.0  # > 0: keep stage P's motion probes on the encoder tokens as an auxiliary loss
+    trains: tuple[str, ...] | None = None  # parameter prefixes that train instead of the stage's (e.g. the refiner)
+    frozen: tuple[str, ...] = ()  # prefixes that stay fixed, besides the stage's own
     ema: float = 0.999
     grad_clip: float = 1.0
     seed: int = 0
@@ -62,42 +144,84 @@ class TrainConfig:
 
     def __post_init__(self):
         if self.stage not in STAGES:
-            raise ValueError(f"unknown stage={self.stage!r}; one of {STAGES}")
-        if self.refiner_only and self.stage != "II":
-            raise ValueError(f"refiner_only trains stage II's refiner; stage={self.stage!r}")
-        if self.length_only and not self.refiner_only:
-            raise ValueError("length_only is a refiner_only run that also freezes the rotation refiner")
-        if self.refiner_only and self.w_flow > 0:
-            raise ValueError("refiner_only freezes the encoder: its motion probes (w_flow > 0) have nothing to train")
+            raise ValueError(f"unknown stage={self.stage!r}; one of {tuple(STAGES)}")
+        for f in ("trains", "frozen"):
+            v = getattr(self, f)
+            if v is not None and not isinstance(v, tuple):
+                object.__setattr__(self, f, prefixes(v))
+        st = STAGES[self.stage]
+        if not any(getattr(self, WEIGHTS[t]) > 0 for t in st.losses):
+            raise ValueError(f"stage {self.stage}: every loss it sums {st.losses} has weight 0; nothing would train")
+        off = [t for t in ("len", "len_rel", "flow") if getattr(self, WEIGHTS[t]) > 0 and t not in st.losses]
+        if off:
+            raise ValueError(f"stage {self.stage} sums no {off} loss; set its weight to 0 or pick another stage")
+
+    @classmethod
+    def for_stage(cls, stage: str, **fields) -> TrainConfig:
+        """The stage's own defaults (e.g. stage P's clips of 4, 8 a step),
+        then ``fields``; unknown names are an error."""
+        if stage not in STAGES:
+            raise ValueError(f"unknown stage={stage!r}; one of {tuple(STAGES)}")
+        known = {f.name for f in dataclass_fields(cls)}
+        bad = sorted(set(fields) - known)
+        if bad:
+            raise ValueError(f"unknown training options {bad}")
+        return cls(stage=stage, **{**dict(STAGES[stage].defaults), **fields})
+
+    @property
+    def spec(self) -> Stage:
+        return STAGES[self.stage]
+
+    def weight(self, term: str) -> float:
+        return float(getattr(self, WEIGHTS[term])) if term in self.spec.losses else 0.0
 
 
-def trainable(
-    model: ABotRecon, stage: str, refiner_only: bool = False, length_only: bool = False
-) -> dict[str, list[nn.Parameter]]:
-    """Parameter groups per stage: I = all but refiner and conf branch;
-    II = refiner (own lr) + the rest but the conf branch (``refiner_only``:
-    the refiner alone; ``length_only``: its step-length head alone); III =
-    conf branch only."""
+def trainable(model: ABotRecon, tc: TrainConfig) -> dict[str, list[nn.Parameter]]:
+    """Parameter groups of ``tc``'s stage (``main`` and, for the stage's
+    ``own_lr`` prefixes, ``refiner``): what the stage trains (or ``tc.trains``)
+    less what it and ``tc.frozen`` keep fixed. Sets ``requires_grad``."""
+    st = tc.spec
+    trains = st.trains if tc.trains is None else tc.trains
+    frozen = st.frozen + tc.frozen if tc.trains is None else tc.frozen
     groups: dict[str, list[nn.Parameter]] = {"main": [], "refiner": []}
-    if length_only and not getattr(model.refiner, "scale", False):
-        raise ValueError("length_only needs a refiner with a step-length head (config refiner_scale)")
     for name, p in model.named_parameters():
-        is_conf = name.startswith(CONF_BRANCH)
-        is_ref = name.startswith(LENGTH_HEAD if length_only else "refiner.")
-        use = (
-            (stage == "III" and is_conf)
-            or (stage == "I" and not (is_conf or is_ref))
-            or (stage == "II" and (is_ref if refiner_only else not is_conf))
-        )
+        use = name.startswith(trains) and not name.startswith(frozen)
         p.requires_grad_(use)
         if use:
-            groups["refiner" if is_ref and stage == "II" else "main"].append(p)
-    return {k: v for k, v in groups.items() if v}
+            groups["refiner" if st.own_lr and name.startswith(st.own_lr) else "main"].append(p)
+    groups = {k: v for k, v in groups.items() if v}
+    if not groups:
+        raise ValueError(
+            f"stage {tc.stage}: no parameter of {model.cfg.name!r} trains (trains {trains}, frozen {frozen}); "
+            f"a part this config lacks (e.g. length-head without refiner_scale)?"
+        )
+    if tc.weight("flow") > 0 and not any(
+        n.startswith("encoder.") and p.requires_grad for n, p in model.named_parameters()
+    ):
+        raise ValueError("the motion probes (w_flow > 0) train the encoder, which this run keeps fixed")
+    return groups
+
+
+def _cat_clips(clips: list[dict]) -> dict[str, torch.Tensor]:
+    return {k: torch.cat([c[k] for c in clips], dim=0) for k in clips[0]}
 
 
 def compute_losses(model: ABotRecon, batch: dict, tc: TrainConfig, probe=None) -> dict[str, torch.Tensor]:
+    """The loss terms of ``tc``'s stage on one batch and their weighted sum
+    (``loss``); terms outside the sum are logged (detached) where cheap."""
+    from .motion import probe_losses
+
+    st = tc.spec
     cfg = model.cfg
-    out = model.forward_sequence(batch["images"], refine=tc.stage != "I")
+    if st.pairs:  # encode frames 1..S-1 of each clip with their predecessors; only the probes read them
+        images = batch["images"]
+        tokens = model.encode(images[:, 1:].flatten(0, 1), images_prev=images[:, :-1].flatten(0, 1))
+        aux = probe_losses(probe, tokens, batch, cfg.patch)
+        res = {f"probe_{k}": v.detach() for k, v in aux.items() if k != "loss"}
+        res["flow"] = aux["loss"]
+        res["loss"] = tc.weight("flow") * aux["loss"]
+        return res
+    out = model.forward_sequence(batch["images"], refine=st.refine)
     pts_gt = L.points_from_depth(batch["depth"], batch["K"])
     valid = (batch["depth"] > 0).float()
     pts_gt, T_gt, scale = L.normalise_clip(pts_gt, valid, batch["T_world_cam"])
@@ -108,34 +232,25 @@ def compute_losses(model: ABotRecon, batch: dict, tc: TrainConfig, probe=None) -
         # so a drive's metre-long steps and a room's centimetres weigh alike
         T_rel = L.scale_translation(T_rel, 1.0 / scale.double())
         pts = pts / scale.float()[:, None, None, None, None]
+    w = {t: tc.weight(t) for t in WEIGHTS}
     res = L.pose_loss(T_rel, T_gt, cfg.window, tc.gamma, tc.w_trans, tc.w_rot, tc.adjacent_only)
     res["pts"] = L.point_loss(pts, pts_gt, valid)
     res["normal"] = L.normal_loss(pts, pts_gt, valid)
     res["smooth"] = L.smooth_loss(out["dw"].float())
-    # logged always; part of the graph only when it is part of the loss
-    res["len"] = L.step_length_loss(T_rel if tc.w_len > 0 else T_rel.detach(), T_gt)
+    # logged always; part of the graph only when part of the loss
+    res["len"] = L.step_length_loss(T_rel if w["len"] > 0 else T_rel.detach(), T_gt)
+    res["len_rel"] = L.step_consistency_loss(T_rel if w["len_rel"] > 0 else T_rel.detach(), T_gt)
     # collapse detector: how much the per-frame pose descriptor moves within a
     # clip, relative to its size (a pose path that ignores the images reads ~0)
     z = out["z"].detach().float()
     res["z_rel_std"] = (z.std(dim=1).mean() / z.abs().mean().clamp_min(1e-12)).detach()
-    total = tc.w_pose * res["pose"].float() + tc.w_pts * res["pts"] + tc.w_normal * res["normal"]
-    res["len_rel"] = L.step_consistency_loss(T_rel if tc.w_len_rel > 0 else T_rel.detach(), T_gt)
-    if tc.w_len > 0:
-        total = total + tc.w_len * res["len"].float()
-    if tc.w_len_rel > 0:
-        total = total + tc.w_len_rel * res["len_rel"].float()
-    if probe is not None:  # frame 0 of a clip is fused with itself: no motion to read
-        from .motion import probe_losses
-
+    if w["flow"] > 0:  # frame 0 of a clip is fused with itself: no motion to read
         aux = probe_losses(probe, out["patches"][:, 1:].flatten(0, 1), batch, cfg.patch)
         res.update({f"probe_{k}": v.detach() for k, v in aux.items() if k != "loss"})
-        total = total + tc.w_flow * aux["loss"]
-    if tc.stage == "II":
-        total = total + tc.w_smooth * res["smooth"]
-    if tc.stage == "III":
+        res["flow"] = aux["loss"]
+    if w["conf"] > 0:
         res["conf"] = L.conf_loss(out["conf"].float(), pts.detach(), pts_gt, valid, tc.conf_tau, tc.conf_align)
-        total = tc.w_conf * res["conf"]
-    res["loss"] = total
+    res["loss"] = sum(wt * res[t].float() for t, wt in w.items() if wt > 0)
     return res
 
 
@@ -148,12 +263,17 @@ class Trainer:
         self.rank = int(os.environ.get("RANK", 0))
         self.world = int(os.environ.get("WORLD_SIZE", 1))
         self.model = model.to(self.device).train()
-        groups = trainable(self.model, tc.stage, tc.refiner_only, tc.length_only)
+        groups = trainable(self.model, tc)
         self.probe = None
-        if tc.w_flow > 0:
+        if tc.weight("flow") > 0:
             from .motion import MotionProbe
 
             cfg = model.cfg
+            if not cfg.stem_prev:
+                raise ValueError(
+                    f"the motion probes need an early-fusion config (stem_prev=True, e.g. --config edge); "
+                    f"{cfg.name!r} encodes each frame alone, so the motion is not observable in its patch tokens"
+                )
             self.probe = MotionProbe(cfg.enc_dim, cfg.grid_h, cfg.grid_w).to(self.device)
             if probe_init is not None and Path(probe_init).is_file():
                 from safetensors.torch import load_file
@@ -187,6 +307,8 @@ class Trainer:
         logs: dict[str, float] = {}
         use_bf16 = tc.bf16 and (self.device.type == "cuda" or tc.cpu_bf16)
         net = self.ddp or self.model
+        if tc.spec.pairs:  # one forward over all clips' pairs
+            batches = [_cat_clips(batches)]
         for b in batches:
             b = {k: v.to(self.device) for k, v in b.items()}
             with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=use_bf16):
@@ -277,7 +399,7 @@ class _DDPModelView:
 
 REINIT_GROUPS = {
     # the pose path: camera token -> camera decoder -> phi_desc -> pose head -> fc_rot / fc_t
-    "pose": ("camera_token", "camera_decoder.", "camera_head.", "pose_head."),
+    "pose": POSE_PATH,
     "refiner": ("refiner.",),
 }
 
@@ -379,7 +501,8 @@ def fit(
                 mlog.flush()
             if bar is not None:
                 bar.update(1)
-                bar.set_postfix(loss=f"{logs['loss']:.3f}", rot=f"{logs['pose_rot_deg']:.2f}", refresh=False)
+                rot = logs.get("pose_rot_deg", logs.get("probe_rot_err_deg", float("nan")))
+                bar.set_postfix(loss=f"{logs['loss']:.3f}", rot=f"{rot:.2f}", refresh=False)
             if tr.step % tc.ckpt_every == 0 or tr.step == end:
                 tr.save(data.state() if hasattr(data, "state") else None)
     if bar is not None:
