@@ -22,8 +22,16 @@ log = logging.getLogger(__name__)
 PACKAGE_FORMAT = "abot-edge-package"
 OPSET = 20
 PRECISIONS = ("fp32", "fp16", "int8")
-# Per-precision tolerances checked by `abot-edge verify` (abs on poses/refiner,
-# abs on points relative to their scale). fp16 figures measured on tiny.
+# Per-precision tolerances checked by `abot-edge verify`: the rotation's and
+# the refiner's errors absolute; translations and points relative to their
+# vector's length plus one (verify.rel_err: absolute under a unit). fp16:
+# `large` (1.0B parameters, random init) measured over 3 frames: translation
+# 0.034 on 5.7-unit steps (relative 5e-3), points 0.36 at up to 118 units (a
+# 3e-3 share; 0.056 per coordinate against that coordinate alone), rotation
+# 4.2e-3, conf 6.4e-3; PyTorch's own fp16 model against its fp32 errs as much
+# on the same frames (translation 0.023, rotation 4.9e-3, points 0.75), and
+# norms, softmax and reductions kept in fp32 change little (translation 0.027,
+# points 0.31): this is fp16's resolution, not a fault of the conversion.
 TOLERANCE = {
     "fp32": {"pose": 1e-4, "points_rel": 1e-4, "conf": 1e-3, "dw": 1e-4, "trajectory": 1e-3},
     # tiny fp16 measured: pose 1.9e-3, points_rel 5.0e-3, conf 3.0e-3, dw 4.1e-4, trajectory 1.6e-2 (36 frames)

@@ -30,6 +30,15 @@ def reference_for(package, checkpoint: str | None = None):
     return build_model(cfg, seed=int(src["seed"]), init=src.get("init", "unit"))
 
 
+def rel_err(sdk: np.ndarray, ref: np.ndarray) -> float:
+    """The largest error of any component of the last axis's vectors (points
+    ``[..., 3]``, a translation ``[3]``), relative to its vector's length plus
+    one: absolute for outputs under a unit, relative for large ones (a point
+    118 m away or a 5 m step carries fp16's error at that magnitude)."""
+    d = np.abs(np.asarray(sdk, np.float64) - np.asarray(ref, np.float64))
+    return float((d / (np.linalg.norm(ref, axis=-1, keepdims=True) + 1.0)).max())
+
+
 def verify_package(
     model_dir, frames: int = 36, checkpoint: str | None = None, provider: str = "cpu", seed: int = 0
 ) -> dict:
@@ -41,7 +50,7 @@ def verify_package(
     model = reference_for(pkg, checkpoint)
     imgs = make_frames(frames, pkg.height, pkg.width, seed)
     state = model.init_state()
-    err = dict.fromkeys(("points_abs", "points_rel", "conf", "pose", "rot", "trans", "dw", "ds"), 0.0)
+    err = dict.fromkeys(("points_abs", "points_rel", "conf", "pose", "rot", "trans", "trans_rel", "dw", "ds"), 0.0)
     T_ref, T_sdk = [], []
     with torch.no_grad():
         for i in range(frames):
@@ -51,7 +60,7 @@ def verify_package(
             p_ref = o["points"][0].numpy()
             d = np.abs(r.points_cam - p_ref)
             err["points_abs"] = max(err["points_abs"], float(d.max()))
-            err["points_rel"] = max(err["points_rel"], float((d / (np.abs(p_ref) + 1.0)).max()))
+            err["points_rel"] = max(err["points_rel"], rel_err(r.points_cam, p_ref))
             err["conf"] = max(err["conf"], float(np.abs(r.conf - torch.sigmoid(o["conf"][0]).numpy()).max()))
             if i > 0:
                 T = o["T_prev_cur"][0].double().numpy()
@@ -59,11 +68,12 @@ def verify_package(
                 T_sdk.append(r.T_prev_cur)
                 err["rot"] = max(err["rot"], float(np.abs(r.T_prev_cur[:3, :3] - T[:3, :3]).max()))
                 err["trans"] = max(err["trans"], float(np.abs(r.T_prev_cur[:3, 3] - T[:3, 3]).max()))
+                err["trans_rel"] = max(err["trans_rel"], rel_err(r.T_prev_cur[:3, 3], T[:3, 3]))
                 dw_sdk = np.zeros(3) if r.dw is None else r.dw  # a package without a refiner: dw = 0
                 err["dw"] = max(err["dw"], float(np.abs(dw_sdk - o["dw"][0].numpy()).max()))
                 ds_sdk = 0.0 if r.ds is None else r.ds  # a refiner that does not correct the length: ds = 0
                 err["ds"] = max(err["ds"], abs(ds_sdk - float(o["ds"][0, 0])))
-    err["pose"] = max(err["rot"], err["trans"])
+    err["pose"] = max(err["rot"], err["trans_rel"])  # rotation entries are unit-scale already
     traj_ref = compose_chain(torch.from_numpy(np.stack(T_ref))[None])[0].numpy()
     traj_sdk = compose_chain(torch.from_numpy(np.stack(T_sdk))[None])[0].numpy()
     err["trajectory"] = float(np.abs(traj_ref - traj_sdk).max())

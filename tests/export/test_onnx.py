@@ -133,6 +133,22 @@ def test_fp16_package_verifies_within_stated_tolerance(tmp_path):
     assert np.isfinite(list(report["max_abs_error"].values())).all()
 
 
+def test_verify_scales_translation_and_point_errors_with_their_magnitude():
+    """verify's rule for translations and points: absolute under a unit,
+    relative to the vector's length above it; a component error is judged
+    against the whole point, not the component (a far point's x carries the
+    error of its depth)."""
+    from abot_export.verify import rel_err
+
+    t = np.array([0.01, -0.02, 0.05])
+    assert rel_err(t + 3e-3, t) == pytest.approx(3e-3 / (np.linalg.norm(t) + 1))  # ~absolute
+    far = np.array([[0.5, 0.2, 118.0]])
+    noisy = far + np.array([[0.06, 0.06, 0.3]])  # fp16's ulp at 118 is 0.06
+    assert rel_err(noisy, far) == pytest.approx(0.3 / (np.linalg.norm(far) + 1)) and rel_err(noisy, far) < 3e-3
+    assert (np.abs(noisy - far) / (np.abs(far) + 1)).max() > 3e-2  # per component it would read 0.04
+    assert rel_err(far * 1.02, far) > 1e-2  # a 2% error at any range still fails fp16's 1e-2
+
+
 def test_int8_package_is_quantized_and_verifies_within_stated_tolerance(tmp_path, tiny_package):
     """``export --precision int8``: the MatMul weights stored as int8 (the
     graphs shrink, DynamicQuantizeLinear / MatMulInteger in them), and the
