@@ -9,7 +9,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import tomllib
 from abot_edge.errors import AbotEdgeError
 
 from .common import _need_export
