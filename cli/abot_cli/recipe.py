@@ -57,7 +57,7 @@ def train_table(spec: str) -> dict:
     """``FILE[:NAME]`` -> the options of its ``[train.NAME]`` table (NAME may
     be left out when there is one); ``init`` naming another of the recipe's
     checkpoints needs ``abot-edge recipe``, which knows where they are."""
-    path, _, name = spec.partition(":") if not Path(spec).is_file() else (spec, "", "")
+    path, name = (spec, "") if Path(spec).is_file() or ":" not in spec else spec.rsplit(":", 1)
     tables = load_recipe(path).get("train", {})
     if not name:
         if len(tables) != 1:

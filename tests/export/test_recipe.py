@@ -25,9 +25,17 @@ def test_the_default_recipe_names_only_options_that_exist():
         assert set(table) <= set(RUN_DEFAULTS) | tc_fields | {"stage", "steps"}, name
         tc = TrainConfig.for_stage(table["stage"], **{k: v for k, v in table.items() if k in tc_fields - {"stage"}})
         assert tc.steps == table["steps"]
-    assert r["train"]["real"]["real"][0] == "/data/sevenscenes@0:800"  # {data} filled
-    assert r["blend"]["tuned"] in r["train"] and set(r["package"]) <= {"checkpoint", "step_smooth", "map_conf"}
-    assert train_table(str(ROOT / "recipes" / "default.toml"))["stage"] == "II"
+    assert all(t["real"][0] == "/data/sevenscenes@0:800" for t in r["train"].values())  # {data} filled
+    assert r["package"]["checkpoint"] in {*r["train"], "blend"} and set(r["package"]) <= {
+        "checkpoint",
+        "step_smooth",
+        "map_conf",
+    }
+    # the parts a run trains or freezes are names the trainer knows
+    from abot_export.train.trainer import PARTS
+
+    assert all(set(t.get("trains", [])) | set(t.get("frozen", [])) <= set(PARTS) for t in r["train"].values())
+    assert train_table(str(ROOT / "recipes" / "default.toml") + ":real")["stage"] == "II"
 
 
 def test_recipe_errors_say_what_to_do(tmp_path):
