@@ -126,7 +126,7 @@ def train_options(args) -> dict:
     then every flag given on the command line (a flag left out is None)."""
     opts: dict = {}
     if args.recipe:
-        from .recipe import train_table
+        from .recipe_file import train_table
 
         opts.update(train_table(args.recipe))
     given = {k: v for k, v in vars(args).items() if v is not None and k not in ("cmd", "fn", "verbose", "recipe")}

@@ -5,7 +5,8 @@ from pathlib import Path
 
 import pytest
 from abot_cli import main
-from abot_cli.recipe import load_recipe, run_recipe, train_table
+from abot_cli.recipe import run_recipe
+from abot_cli.recipe_file import load_recipe, train_table
 from abot_cli.train import RUN_DEFAULTS
 from abot_edge.errors import AbotEdgeError
 from abot_export.checkpoint import save_checkpoint
