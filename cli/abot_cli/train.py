@@ -43,16 +43,27 @@ def train(out: str | Path, *, steps: int, stage: str = "I", progress: bool = Tru
     the stage's own defaults fill the rest. -> ``{"out", "step", "stage"}``."""
     _need_export()
     import torch
-    from abot_export.train.data import make_clips
-    from abot_export.train.trainer import TrainConfig, fit
+    from abot_export.train.trainer import TrainConfig
 
     bad = sorted(set(options) - set(RUN_DEFAULTS) - {f.name for f in fields(TrainConfig)} - {"stage", "steps"})
     if bad:
         raise AbotEdgeError(f"train: unknown options {bad}")
     o = {**RUN_DEFAULTS, **options}
     tc_fields = {k: v for k, v in options.items() if k in {f.name for f in fields(TrainConfig)}}
+    threads = torch.get_num_threads()
     if o["threads"]:
         torch.set_num_threads(o["threads"])
+    try:
+        return _train(out, steps, stage, progress, o, tc_fields)
+    finally:
+        torch.set_num_threads(threads)  # a caller's (e.g. a recipe's next step's) threads as they were
+
+
+def _train(out, steps: int, stage: str, progress: bool, o: dict, tc_fields: dict) -> dict:
+    import torch
+    from abot_export.train.data import make_clips
+    from abot_export.train.trainer import TrainConfig, fit
+
     if o["init"] and o["init_pi3"]:
         raise AbotEdgeError("pass at most one of --init CKPT and --init-pi3 FILE")
     data = o["data"]

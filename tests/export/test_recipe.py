@@ -87,7 +87,11 @@ map_conf = 0.2
 """
     )
     out = tmp_path / "out"
+    import torch
+
+    threads = torch.get_num_threads()
     assert main(["recipe", str(recipe), "--out", str(out), "--threads", "1"]) == 0
+    assert torch.get_num_threads() == threads  # the run's threads do not outlive it
     summary = json.loads((out / "recipe.json").read_text())
     assert json.loads((out / "ft" / "last" / "state.json").read_text())["step"] == 2
     man = json.loads((out / "package" / "manifest.json").read_text())
