@@ -52,6 +52,7 @@ def test_recipe_errors_say_what_to_do(tmp_path):
         run_recipe(bad, tmp_path / "o", {"data": str(tmp_path / "missing")})
 
 
+@pytest.mark.slow  # ~60 s: two exports, a validation and a training run of the tiny model
 def test_a_recipe_trains_blends_validates_and_packages_then_resumes(tmp_path, sevenscenes_folder):
     """start -> stage II -> blend -> validate on a real-layout folder -> the
     package with its metric check; run again, nothing trains twice."""
