@@ -112,8 +112,18 @@ def run_recipe(
             tmp.rename(check)
             summary["candidate_sha256"] = cand.get("source", {}).get("sha256")
         summary["validation"] = str(check)
-    manifest = export_model(out / "package", checkpoint=ckpt, metric_check=str(check) if check else None, **pkg)
+    # the package is exported again only when what it is made of changed
+    from abot_export.checkpoint import file_sha256
+
+    inputs = {"checkpoint_sha256": file_sha256(ckpt), "validation_sha256": file_sha256(check) if check else None, **pkg}
+    prev = json.loads((out / "recipe.json").read_text()) if (out / "recipe.json").is_file() else {}
+    man_path = out / "package" / "manifest.json"
+    if prev.get("package_inputs") == inputs and man_path.is_file():
+        manifest = json.loads(man_path.read_text())
+    else:
+        manifest = export_model(out / "package", checkpoint=ckpt, metric_check=str(check) if check else None, **pkg)
     summary["package"] = str(out / "package")
+    summary["package_inputs"] = inputs
     summary["metric_check"] = manifest.get("metric_check")
     (out / "recipe.json").write_text(json.dumps(summary, indent=1, default=str))
     log(f"abot-edge recipe: the package is {out / 'package'} (checkpoint {ckpt})")

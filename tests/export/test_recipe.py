@@ -101,6 +101,7 @@ map_conf = 0.2
     val = json.loads((out / "validation_real.json").read_text())
     assert [r["name"] for r in val["recordings"]] == ["seven_val"]
     # resumed: the finished steps are not redone
-    mtimes = {p: p.stat().st_mtime_ns for p in [out / "ft" / "last" / "ema.safetensors", out / "validation_real.json"]}
+    done = [out / "ft" / "last" / "ema.safetensors", out / "validation_real.json", out / "package" / "manifest.json"]
+    mtimes = {p: p.stat().st_mtime_ns for p in done}
     run_recipe(recipe, out, threads=1, log=lambda m: None)
     assert all(p.stat().st_mtime_ns == t for p, t in mtimes.items())
