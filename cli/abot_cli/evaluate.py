@@ -152,7 +152,8 @@ def cmd_loop_bench(args) -> int:
 
     kw = {"n_frames": args.frames, "threads": args.threads}
     off = clean(run_loop_sequence(args.model, "loop", odometry="model", loop=False, **kw))
-    on = clean(run_loop_sequence(args.model, "loop", odometry="model", loop=True, **kw))
+    # the backend behind the stream as `run` has it (its latency cost; queries dropped when behind)
+    on = clean(run_loop_sequence(args.model, "loop", odometry="model", loop=True, wait=False, **kw))
     noisy = clean(run_loop_sequence(args.model, "loop", odometry="noisy", inject_wrong=True, **kw))
     room = clean(run_loop_sequence(args.model, "room", "handheld", odometry="noisy", **kw))
     street = clean(run_loop_sequence(args.model, "street", "drive", seed=1_000_007, odometry="noisy", **kw))

@@ -51,11 +51,18 @@ def run_loop_sequence(
     loop: bool = True,
     threads: int | None = None,
     inject_wrong: bool = False,
+    wait: bool = True,
 ) -> dict:
     """Stream one simulated sequence; -> metrics of the raw chain and (with
     ``loop``) of the loop-closed trajectory, the backend's statistics, each
-    accepted loop's true distance, and per-frame latency of the stream side
-    (``rec.step`` + ``lc.push``)."""
+    accepted loop's true distance and pose error, and per-frame latency of
+    the stream side (``rec.step`` + ``lc.push``).
+
+    ``wait``: each keyframe's query is done before the next frame is read
+    (outside the latency timing), so the loops found do not depend on how
+    busy the machine is; ``wait=False`` runs the backend as ``run`` does,
+    behind the stream, dropping queries when it falls behind (the latency
+    figures under load)."""
     if odometry not in ("model", "noisy"):
         raise ValueError(f"{odometry=}: model or noisy")
     rec = StreamingReconstructor(model_dir, threads=threads, descriptors=loop, keep_image=loop)
@@ -63,6 +70,7 @@ def run_loop_sequence(
     lc = LoopClosure(model_dir, cfg or LoopConfig()) if loop else None
     T_gt = np.stack([cam.gt(i)["T_world_cam"] for i in range(n_frames)])
     steps = chain = None
+    unit = None  # metres per model unit (noisy odometry); else the Sim(3) fit's scale
     t, est, lat = [], [], []
     try:
         for i, fr in enumerate(cam):
@@ -80,6 +88,8 @@ def run_loop_sequence(
             if lc is not None:
                 lc.push(r)
             lat.append(time.perf_counter() - t0)
+            if lc is not None and wait:
+                lc.drain()
             t.append(r.timestamp)
             est.append(r.T_world_cam)
         wrong = None
@@ -117,25 +127,27 @@ def run_loop_sequence(
         _, T_lc = lc.trajectory()
         out["lc"] = metrics(T_lc)
         out["backend"] = lc.summary()
-        out["loops"] = [
-            {
-                "frame_i": e.frame_i,
-                "frame_j": e.frame_j,
-                "true_distance_m": float(np.linalg.norm(T_gt[e.frame_i][:3, 3] - T_gt[e.frame_j][:3, 3])),
-                # the loop's rotation against the true relative rotation
-                "rot_err_deg": float(
-                    np.degrees(
-                        np.linalg.norm(so3_log(e.T_j_i[:3, :3].T @ (inv_T(T_gt[e.frame_j]) @ T_gt[e.frame_i])[:3, :3]))
-                    )
-                ),
-                "ncc": e.checks["ncc"],
-                "inliers": min(e.checks["inliers_fwd"], e.checks["inliers_bwd"]),
-            }
-            for e in lc.loops
-        ]
+        m_per_unit = unit if unit is not None else out["raw"]["scale"]
+        out["loops"] = [loop_error(e, T_gt, m_per_unit) for e in lc.loops]
         out["wrong_candidate"] = wrong
         out["_lc"] = lc
     return out
+
+
+def loop_error(e, T_gt: np.ndarray, m_per_unit: float) -> dict:
+    """An accepted loop against the truth: the frames' true distance, the
+    error of the loop's rotation and of its translation (model units times
+    ``m_per_unit``) against the true relative pose."""
+    true = inv_T(T_gt[e.frame_j]) @ T_gt[e.frame_i]
+    return {
+        "frame_i": e.frame_i,
+        "frame_j": e.frame_j,
+        "true_distance_m": float(np.linalg.norm(true[:3, 3])),
+        "rot_err_deg": float(np.degrees(np.linalg.norm(so3_log(e.T_j_i[:3, :3].T @ true[:3, :3])))),
+        "trans_err_m": float(np.linalg.norm(m_per_unit * e.T_j_i[:3, 3] - true[:3, 3])),
+        "ncc": e.checks["ncc"],
+        "inliers": min(e.checks["inliers_fwd"], e.checks["inliers_bwd"]),
+    }
 
 
 def revisit_frames(T_gt: np.ndarray, exclude: int, radius: float = 2.0) -> int:
