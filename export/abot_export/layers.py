@@ -21,7 +21,8 @@ MASK_NEG = -1.0e4
 def rope_tables(grid_h: int, grid_w: int, n_special: int, head_dim: int, freq: float) -> torch.Tensor:
     """2-D RoPE tables (CroCo/Pi3 convention) for one frame's tokens.
 
-    Returns ``[4, T, head_dim // 2]`` float32: cos_y, sin_y, cos_x, sin_x.
+    Returns ``[2, T, head_dim]`` float32: cos and sin, the first half of the
+    head's channels at the token's row (y), the second half at its column (x).
     Special tokens sit at position (0, 0); patch (r, c) at (r + 1, c + 1).
     Built in float64 and rounded once so the tables are bit-reproducible.
     """
@@ -32,26 +33,33 @@ def rope_tables(grid_h: int, grid_w: int, n_special: int, head_dim: int, freq: f
     )
     pos_y = torch.cat([torch.zeros(n_special, dtype=torch.float64), ys.reshape(-1) + 1])  # [T]
     pos_x = torch.cat([torch.zeros(n_special, dtype=torch.float64), xs.reshape(-1) + 1])  # [T]
-    out = []
-    for pos in (pos_y, pos_x):
-        f = pos[:, None] * inv_freq[None, :]  # [T, half/2]
-        f = torch.cat([f, f], dim=-1)  # [T, half]
-        out += [f.cos(), f.sin()]
-    return torch.stack(out).to(torch.float32)  # [4, T, half]
+    f = [pos[:, None] * inv_freq[None, :] for pos in (pos_y, pos_x)]  # 2 x [T, half/2]
+    f = torch.cat([f[0], f[0], f[1], f[1]], dim=-1)  # [T, head_dim]
+    return torch.stack([f.cos(), f.sin()]).to(torch.float32)
 
 
-def _rotate_half(x: torch.Tensor) -> torch.Tensor:
-    x1, x2 = x.chunk(2, dim=-1)
-    return torch.cat([-x2, x1], dim=-1)
+def rope_rotation(head_dim: int) -> torch.Tensor:
+    """``[head_dim, head_dim]``: ``x @ R`` is rotate-half applied to each half
+    of ``x`` (``(a, b) -> (-b, a)`` per half). A signed permutation, so the
+    product is exact; one MatMul in the graph instead of the splits, negations
+    and concatenations of rotate-half (38 Split and 41 Concat nodes in the
+    default decoder step)."""
+    q = head_dim // 4
+    R = torch.zeros(head_dim, head_dim)
+    for off in (0, 2 * q):
+        i = torch.arange(q) + off
+        R[i + q, i] = -1.0  # out[a] = -x[b]
+        R[i, i + q] = 1.0  # out[b] = x[a]
+    return R
 
 
-def apply_rope(x: torch.Tensor, tables: torch.Tensor) -> torch.Tensor:
-    """x ``[..., T, dh]``; first half of dh rotates by y, second half by x."""
-    cos_y, sin_y, cos_x, sin_x = tables.to(x.dtype)
-    y, xx = x.chunk(2, dim=-1)
-    y = y * cos_y + _rotate_half(y) * sin_y
-    xx = xx * cos_x + _rotate_half(xx) * sin_x
-    return torch.cat([y, xx], dim=-1)
+def apply_rope(x: torch.Tensor, rope: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+    """x ``[..., T, dh]``; rope = (tables ``[2, T, dh]`` of :func:`rope_tables`,
+    rotation ``[dh, dh]`` of :func:`rope_rotation`): the first half of dh
+    rotates by the row, the second half by the column."""
+    tables, rotation = rope
+    cos, sin = tables.to(x.dtype)
+    return x * cos + (x @ rotation.to(x.dtype)) * sin
 
 
 class LayerScale(nn.Module):
@@ -83,7 +91,7 @@ class Attention(nn.Module):
         self.q_norm = nn.LayerNorm(self.head_dim) if qk_norm else nn.Identity()
         self.k_norm = nn.LayerNorm(self.head_dim) if qk_norm else nn.Identity()
 
-    def project(self, x: torch.Tensor, rope: torch.Tensor | None):
+    def project(self, x: torch.Tensor, rope: tuple[torch.Tensor, torch.Tensor] | None):
         """x ``[N, T, C]`` -> q, k, v ``[N, heads, T, dh]`` (k after norm and RoPE)."""
         N, T, C = x.shape
         qkv = self.qkv(x).view(N, T, 3, self.heads, self.head_dim)  # [N, T, 3, h, dh]

@@ -28,7 +28,7 @@ from torch import nn
 
 from .config import ModelConfig
 from .geometry import make_T, so3_exp, svd_orthogonalize
-from .layers import MASK_NEG, Block, TransformerDecoder, init_weights, rope_tables
+from .layers import MASK_NEG, Block, TransformerDecoder, init_weights, rope_rotation, rope_tables
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -351,11 +351,18 @@ class ABotRecon(nn.Module):
         self.register_buffer("image_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1))
         self.register_buffer("image_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1))
         args = (cfg.grid_h, cfg.grid_w, cfg.n_special)
-        self.register_buffer("rope_dec", rope_tables(*args, cfg.dec_head_dim, cfg.rope_freq), persistent=False)
-        self.register_buffer(
-            "rope_head", rope_tables(*args, cfg.head_dim // cfg.head_heads, cfg.rope_freq), persistent=False
-        )
+        for name, dh in (("dec", cfg.dec_head_dim), ("head", cfg.head_dim // cfg.head_heads)):
+            self.register_buffer(f"rope_{name}_tables", rope_tables(*args, dh, cfg.rope_freq), persistent=False)
+            self.register_buffer(f"rope_{name}_rotation", rope_rotation(dh), persistent=False)
         self.reset_parameters()
+
+    @property
+    def rope_dec(self) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.rope_dec_tables, self.rope_dec_rotation
+
+    @property
+    def rope_head(self) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.rope_head_tables, self.rope_head_rotation
 
     # ------------------------------------------------------------------ init
     def reset_parameters(self) -> None:

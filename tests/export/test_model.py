@@ -210,6 +210,39 @@ def test_model_info_tiny_counts_and_flops():
     assert info["tokens_per_frame"] == 5 + 4 + 8 * 14
 
 
+def test_rope_is_rotate_half_per_half_and_depends_on_relative_position():
+    """The graph's RoPE (one product with a signed permutation) is the
+    CroCo/Pi3 rotate-half on each half of the head, bit for bit, and the
+    score of a query and a key depends only on their offset in the grid."""
+    from abot_export.layers import apply_rope, rope_rotation, rope_tables
+
+    dh, gh, gw, ns = 32, 3, 5, 2
+    tables, R = rope_tables(gh, gw, ns, dh, 100.0), rope_rotation(dh)
+    assert tables.shape == (2, ns + gh * gw, dh) and R.shape == (dh, dh)
+    assert (R.abs().sum(0) == 1).all() and (R.abs().sum(1) == 1).all()  # a signed permutation
+    x = torch.randn(2, 3, ns + gh * gw, dh, generator=torch.Generator().manual_seed(0))
+
+    def rotate_half(t):
+        a, b = t.chunk(2, dim=-1)
+        return torch.cat([-b, a], dim=-1)
+
+    cos, sin = tables
+    want = [h * c + rotate_half(h) * s for h, c, s in zip(x.chunk(2, -1), cos.chunk(2, -1), sin.chunk(2, -1))]
+    assert torch.equal(apply_rope(x, (tables, R)), torch.cat(want, dim=-1))
+    # <rope(q) at p, rope(k) at p'> is a function of p - p': patches (0,0)-(1,2) and (1,1)-(2,3)
+    q, k = torch.randn(dh, dtype=torch.float64), torch.randn(dh, dtype=torch.float64)
+    t64 = (tables.double(), R.double())
+
+    def score(pq, pk):
+        i, j = ns + pq[0] * gw + pq[1], ns + pk[0] * gw + pk[1]
+        rq = apply_rope(q[None].expand(ns + gh * gw, dh), t64)[i]
+        rk = apply_rope(k[None].expand(ns + gh * gw, dh), t64)[j]
+        return float(rq @ rk)
+
+    assert score((0, 0), (1, 2)) == pytest.approx(score((1, 1), (2, 3)), abs=1e-6)
+    assert abs(score((0, 0), (1, 2)) - score((0, 0), (2, 0))) > 1e-3
+
+
 def test_so3_helpers():
     g = torch.Generator().manual_seed(0)
     w = torch.randn(50, 3, generator=g, dtype=torch.float64)
