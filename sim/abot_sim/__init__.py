@@ -323,7 +323,7 @@ def _speed_profile(rng, n: int, fps: float, v_max: float = 10.0, accel: float = 
     return out
 
 
-TRAJECTORIES = ("drive", "drive-varied", "handheld", "quadruped", "orbit")  # + real:NAME (REAL)
+TRAJECTORIES = ("drive", "drive-varied", "handheld", "handheld-slow", "quadruped", "orbit")  # + real:NAME (REAL)
 
 
 def make_trajectory(kind: str, n: int, fps: float, seed: int, scene_name: str, shared: Path | None = None):
@@ -351,14 +351,20 @@ def make_trajectory(kind: str, n: int, fps: float, seed: int, scene_name: str, s
         # the constant-speed drives keep theirs from the path, bit for bit as before
         head = heading if kind == "drive-varied" else None
         return _poses_from_path(pos, pitch=_smooth_noise(rng, n, 0.01, 5), heading=head), t
-    if kind == "handheld":
-        pos, head = _walk(rng, n, fps, rng.uniform(0.5, 1.2), scene_name, 0.03)
+    if kind in ("handheld", "handheld-slow"):
+        # handheld-slow: a camera carried as real handheld captures are (7-Scenes:
+        # 0.22 m/s median at 47 deg/s; the walk here 0.5-1.2 m/s at ~27 deg/s):
+        # speeds log-uniform in 0.1-0.8 m/s, the look-around jitter twice as wide
+        slow = kind == "handheld-slow"
+        speed = float(np.exp(rng.uniform(np.log(0.1), np.log(0.8)))) if slow else rng.uniform(0.5, 1.2)
+        look = 2.0 if slow else 1.0
+        pos, head = _walk(rng, n, fps, speed, scene_name, 0.03)
         pos += [0, 0, 1.5]
         pos[:, 2] += _smooth_noise(rng, n, 0.05, int(fps / 2))
         return _poses_from_path(
             pos,
-            yaw_jitter=_smooth_noise(rng, n, 0.15, int(fps / 2)),
-            pitch=_smooth_noise(rng, n, 0.12, int(fps / 2)),
+            yaw_jitter=_smooth_noise(rng, n, 0.15 * look, int(fps / 2)),
+            pitch=_smooth_noise(rng, n, 0.12 * look, int(fps / 2)),
             roll=_smooth_noise(rng, n, 0.05, int(fps / 2)),
             heading=head,
         ), t

@@ -170,3 +170,25 @@ def test_varied_drives_brake_stop_and_pull_away_within_a_cars_acceleration():
     const = SimCamera("street", "drive", n_frames=150, fps=15, seed=0, width=112, height=63).poses[:, :2, 3]
     assert np.ptp(np.linalg.norm(np.diff(const, axis=0), axis=1)) < 1e-9  # the held-out kind stays as it was
     assert ("street", "drive-varied") in MIXES["varied"] and ("street", "drive") not in MIXES["varied-heavy"]
+
+
+def test_slow_handheld_moves_at_real_handheld_speeds_and_the_walk_is_unchanged():
+    """``handheld-slow``: speeds in 0.1-0.8 m/s (real handheld captures: 7-Scenes
+    0.22 m/s median); ``handheld`` keeps its walking speeds (the held-out
+    tables were measured on them)."""
+    from abot_export.train.data import MIXES
+    from abot_sim import make_trajectory
+
+    def speeds(kind):
+        out = []
+        for seed in range(6):
+            T, t = make_trajectory(kind, 90, 15.0, 900_000 + seed, "room")
+            out.append(np.median(np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1) / np.diff(t)))
+        return np.array(out)
+
+    slow, walk = speeds("handheld-slow"), speeds("handheld")
+    assert (slow > 0.08).all() and (slow < 0.85).all() and np.median(slow) < 0.45
+    assert (walk > 0.45).all() and (walk < 1.3).all()
+    T0, _ = make_trajectory("handheld", 90, 15.0, 900_000, "room")
+    assert T0[0, 2, 3] == pytest.approx(1.5, abs=0.2) and np.isfinite(T0).all()
+    assert ("room", "handheld-slow") in MIXES["with-real-varied-slow"]

@@ -227,7 +227,8 @@ def test_rope_is_rotate_half_per_half_and_depends_on_relative_position():
         return torch.cat([-b, a], dim=-1)
 
     cos, sin = tables
-    want = [h * c + rotate_half(h) * s for h, c, s in zip(x.chunk(2, -1), cos.chunk(2, -1), sin.chunk(2, -1))]
+    halves = zip(x.chunk(2, -1), cos.chunk(2, -1), sin.chunk(2, -1), strict=True)
+    want = [h * c + rotate_half(h) * s for h, c, s in halves]
     assert torch.equal(apply_rope(x, (tables, R)), torch.cat(want, dim=-1))
     # <rope(q) at p, rope(k) at p'> is a function of p - p': patches (0,0)-(1,2) and (1,1)-(2,3)
     q, k = torch.randn(dh, dtype=torch.float64), torch.randn(dh, dtype=torch.float64)

@@ -144,6 +144,10 @@ TRAIN_MIX_VARIED_HEAVY = TRAIN_MIX_VARIED + 2 * (("street", "drive-varied"),)
 # drives and as many drives whose speed changes (a refiner that corrects the
 # step's length must see steady and changing speeds alike)
 TRAIN_MIX_REAL_VARIED = TRAIN_MIX_REAL + (("street", "drive-varied"),)
+# with-real-varied and handheld captures at real handheld speeds (sim
+# "handheld-slow": 0.1-0.8 m/s, twice the looking around), so that a walking
+# speed is not the answer to every handheld clip
+TRAIN_MIX_REAL_VARIED_SLOW = TRAIN_MIX_REAL_VARIED + (("room", "handheld-slow"), ("field", "handheld-slow"))
 MIXES = {
     "synthetic": TRAIN_MIX,
     "with-real": TRAIN_MIX_REAL,
@@ -152,6 +156,7 @@ MIXES = {
     "varied": TRAIN_MIX_VARIED,
     "varied-heavy": TRAIN_MIX_VARIED_HEAVY,
     "with-real-varied": TRAIN_MIX_REAL_VARIED,
+    "with-real-varied-slow": TRAIN_MIX_REAL_VARIED_SLOW,
 }
 # mixes drawn as interleaved streams: with --batch 2, every step holds one
 # clip of each (a drive and a clip of the synthetic mix), so the gradient
