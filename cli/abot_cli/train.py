@@ -289,12 +289,15 @@ def add_commands(sub) -> None:
             "varied-heavy",
             "with-real-varied",
             "with-real-varied-slow",
+            "with-real-varied-scan",
         ],
         help="simulated trajectories: synthetic walks/drives/orbits (default), + recorded ones (TUM fr1/xyz, EuRoC "
         "V1_02), street drives only, synthetic with 3x the drives, or a street drive and a synthetic clip in turn "
         "(with --batch 2: one of each in every step); varied / varied-heavy: synthetic / 3x drives, the drives "
         "with speeds that change and stop; with-real-varied: with-real plus as many varied drives as constant ones; "
-        "with-real-varied-slow: that and handheld captures at real handheld speeds (0.1-0.8 m/s)",
+        "with-real-varied-slow: that and handheld captures at real handheld speeds (0.1-0.8 m/s); "
+        "with-real-varied-scan: with-real-varied and cameras that scan a place (moving sideways while they look "
+        "at a point, as real handheld recordings do)",
     )
     t.add_argument(
         "--units",

@@ -323,7 +323,47 @@ def _speed_profile(rng, n: int, fps: float, v_max: float = 10.0, accel: float = 
     return out
 
 
-TRAJECTORIES = ("drive", "drive-varied", "handheld", "handheld-slow", "quadruped", "orbit")  # + real:NAME (REAL)
+# + real:NAME (REAL)
+TRAJECTORIES = ("drive", "drive-varied", "handheld", "handheld-slow", "handheld-scan", "quadruped", "orbit")
+
+# handheld-scan: where the camera looks from its own centre, per scene: the distance of
+# the point it keeps looking at (m), and how far the camera wanders about its centre (m)
+SCAN_LOOK = {"room": (1.5, 3.5, 1.2), "field": (2.0, 8.0, 3.0)}
+
+
+def _scan(rng, n: int, fps: float, scene_name: str) -> np.ndarray:
+    """A camera scanning a place as people film one: it keeps looking at a point
+    that drifts slowly while it moves in any direction, sideways most. The step in
+    the camera's frame is then mostly lateral, as on real handheld recordings
+    (7-Scenes: mean |x| 0.70, |y| 0.37, |z| 0.42 of the unit step, 10% forward),
+    where the walks look where they go (99% forward). Speed log-uniform in
+    0.1-0.8 m/s, vertical motion at half the horizontal."""
+    if scene_name not in SCAN_LOOK:
+        raise ValueError(f"handheld-scan needs an enclosed or open scene: one of {sorted(SCAN_LOOK)}")
+    near, far, wander = SCAN_LOOK[scene_name]
+    ax, ay = WALK_AREA[scene_name]
+    speed = float(np.exp(rng.uniform(np.log(0.1), np.log(0.8))))
+    corr = int(fps * rng.uniform(1.0, 2.5))
+    path = np.stack([_smooth_noise(rng, n, 1.0, corr) for _ in range(3)], 1) * [1.0, 1.0, 0.5]
+    v = np.linalg.norm(np.diff(path, axis=0), axis=1) * fps
+    path *= speed / max(float(np.median(v)), 1e-9)
+    centre = np.r_[rng.uniform(-0.5, 0.5, 2) * [ax, ay], 1.4]
+    lim = np.array([ax, ay, 0.5])
+    pos = centre + lim * np.tanh(path / lim)  # the free area's box, softly; also bounds the wander
+    pos[:, :2] = centre[:2] + np.clip(pos[:, :2] - centre[:2], -wander, wander)
+    yaw = rng.uniform(-np.pi, np.pi) + _smooth_noise(rng, n, 0.6, int(fps * 3))
+    dist = rng.uniform(near, far)
+    look = np.stack([np.cos(yaw), np.sin(yaw), np.zeros(n)], 1) * dist
+    look[:, 2] = _smooth_noise(rng, n, 0.5, int(fps * 3)) - 0.4 * rng.random()
+    target = centre + look
+    T = np.tile(np.eye(4), (n, 1, 1))
+    shake = [_smooth_noise(rng, n, a, int(fps / 2)) for a in (0.08, 0.06, 0.05)]
+    for i in range(n):
+        R = look_rotation(target[i] - pos[i])
+        for axis, angle in zip(np.eye(3)[[1, 0, 2]], shake, strict=True):  # yaw, pitch, roll shake
+            R = R @ _rot_axis(axis, angle[i])
+        T[i, :3, :3], T[i, :3, 3] = R, pos[i]
+    return T
 
 
 def make_trajectory(kind: str, n: int, fps: float, seed: int, scene_name: str, shared: Path | None = None):
@@ -368,6 +408,8 @@ def make_trajectory(kind: str, n: int, fps: float, seed: int, scene_name: str, s
             roll=_smooth_noise(rng, n, 0.05, int(fps / 2)),
             heading=head,
         ), t
+    if kind == "handheld-scan":
+        return _scan(rng, n, fps, scene_name), t
     if kind == "quadruped":
         speed = rng.uniform(0.6, 1.5)
         gait = rng.uniform(1.6, 2.6)  # Hz

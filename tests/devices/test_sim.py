@@ -192,3 +192,40 @@ def test_slow_handheld_moves_at_real_handheld_speeds_and_the_walk_is_unchanged()
     T0, _ = make_trajectory("handheld", 90, 15.0, 900_000, "room")
     assert T0[0, 2, 3] == pytest.approx(1.5, abs=0.2) and np.isfinite(T0).all()
     assert ("room", "handheld-slow") in MIXES["with-real-varied-slow"]
+
+
+def test_scanning_camera_steps_sideways_like_real_handheld_footage_and_stays_in_the_room():
+    """``handheld-scan``: the camera looks at a point while it moves, so its step
+    in its own frame is mostly not forward (real 7-Scenes: 10% of the steps
+    within 45 deg of the optical axis, the walks 99%), at handheld speeds,
+    without jumps, inside the room's free area; unknown scenes are refused."""
+    from abot_edge.se3 import so3_log
+    from abot_export.train.data import MIXES
+    from abot_sim import build_scene, make_trajectory
+
+    def steps(kind, scene):
+        u, speed, rot = [], [], []
+        for seed in range(8):
+            T, t = make_trajectory(kind, 90, 15.0, 910_000 + seed, scene)
+            S = np.linalg.inv(T[:-1]) @ T[1:]
+            n = np.linalg.norm(S[:, :3, 3], axis=1)
+            u.append(S[:, :3, 3] / n[:, None])
+            speed.append(np.median(n / np.diff(t)))
+            rot.append(max(np.degrees(np.linalg.norm(so3_log(R))) for R in S[:, :3, :3]))
+        return np.concatenate(u), np.array(speed), np.array(rot)
+
+    for scene in ("room", "field"):
+        u, speed, rot = steps("handheld-scan", scene)
+        assert np.mean(u[:, 2] > 0.7) < 0.35 and np.mean(u[:, 2] < -0.7) > 0.05, scene
+        assert np.abs(u[:, 0]).mean() > 0.45, scene
+        assert (speed > 0.05).all() and (speed < 0.85).all(), scene
+        assert (rot < 6.0).all(), scene  # deg per frame at 15 fps: no jumps
+    walk, _, _ = steps("handheld", "room")
+    assert np.mean(walk[:, 2] > 0.7) > 0.9
+    lo, hi = build_scene("room", 0).bounds  # the free space for camera paths
+    for seed in range(8):
+        T, _ = make_trajectory("handheld-scan", 150, 15.0, 910_000 + seed, "room")
+        assert (T[:, :3, 3] > lo).all() and (T[:, :3, 3] < hi).all()
+    with pytest.raises(ValueError, match="handheld-scan"):
+        make_trajectory("handheld-scan", 30, 15.0, 0, "street")
+    assert MIXES["with-real-varied-scan"].count(("room", "handheld-scan")) == 2

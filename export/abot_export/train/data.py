@@ -148,6 +148,15 @@ TRAIN_MIX_REAL_VARIED = TRAIN_MIX_REAL + (("street", "drive-varied"),)
 # "handheld-slow": 0.1-0.8 m/s, twice the looking around), so that a walking
 # speed is not the answer to every handheld clip
 TRAIN_MIX_REAL_VARIED_SLOW = TRAIN_MIX_REAL_VARIED + (("room", "handheld-slow"), ("field", "handheld-slow"))
+# with-real-varied and cameras that scan a place (sim "handheld-scan": they look at
+# a point while they move, sideways most, 0.1-0.8 m/s), so that the step's
+# direction is measured, not the walks' "forward" (real handheld steps are 10%
+# forward, the walks' 99%; docs/training_log.md)
+TRAIN_MIX_REAL_VARIED_SCAN = TRAIN_MIX_REAL_VARIED + (
+    ("room", "handheld-scan"),
+    ("room", "handheld-scan"),
+    ("field", "handheld-scan"),
+)
 MIXES = {
     "synthetic": TRAIN_MIX,
     "with-real": TRAIN_MIX_REAL,
@@ -157,6 +166,7 @@ MIXES = {
     "varied-heavy": TRAIN_MIX_VARIED_HEAVY,
     "with-real-varied": TRAIN_MIX_REAL_VARIED,
     "with-real-varied-slow": TRAIN_MIX_REAL_VARIED_SLOW,
+    "with-real-varied-scan": TRAIN_MIX_REAL_VARIED_SCAN,
 }
 # mixes drawn as interleaved streams: with --batch 2, every step holds one
 # clip of each (a drive and a clip of the synthetic mix), so the gradient
