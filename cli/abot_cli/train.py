@@ -290,6 +290,7 @@ def add_commands(sub) -> None:
             "with-real-varied",
             "with-real-varied-slow",
             "with-real-varied-scan",
+            "with-real-varied-scan-heavy",
         ],
         help="simulated trajectories: synthetic walks/drives/orbits (default), + recorded ones (TUM fr1/xyz, EuRoC "
         "V1_02), street drives only, synthetic with 3x the drives, or a street drive and a synthetic clip in turn "
@@ -297,7 +298,8 @@ def add_commands(sub) -> None:
         "with speeds that change and stop; with-real-varied: with-real plus as many varied drives as constant ones; "
         "with-real-varied-slow: that and handheld captures at real handheld speeds (0.1-0.8 m/s); "
         "with-real-varied-scan: with-real-varied and cameras that scan a place (moving sideways while they look "
-        "at a point, as real handheld recordings do)",
+        "at a point, as real handheld recordings do); with-real-varied-scan-heavy: a third of the simulated clips "
+        "scanning",
     )
     t.add_argument(
         "--units",

@@ -229,3 +229,5 @@ def test_scanning_camera_steps_sideways_like_real_handheld_footage_and_stays_in_
     with pytest.raises(ValueError, match="handheld-scan"):
         make_trajectory("handheld-scan", 30, 15.0, 0, "street")
     assert MIXES["with-real-varied-scan"].count(("room", "handheld-scan")) == 2
+    heavy = MIXES["with-real-varied-scan-heavy"]
+    assert sum(kind == "handheld-scan" for _, kind in heavy) * 3 > len(heavy)

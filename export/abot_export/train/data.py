@@ -157,6 +157,8 @@ TRAIN_MIX_REAL_VARIED_SCAN = TRAIN_MIX_REAL_VARIED + (
     ("room", "handheld-scan"),
     ("field", "handheld-scan"),
 )
+# the same with a third of the simulated clips scanning (6 scans to 11 other kinds)
+TRAIN_MIX_REAL_VARIED_SCAN_HEAVY = TRAIN_MIX_REAL_VARIED + 2 * TRAIN_MIX_REAL_VARIED_SCAN[-3:]
 MIXES = {
     "synthetic": TRAIN_MIX,
     "with-real": TRAIN_MIX_REAL,
@@ -167,6 +169,7 @@ MIXES = {
     "with-real-varied": TRAIN_MIX_REAL_VARIED,
     "with-real-varied-slow": TRAIN_MIX_REAL_VARIED_SLOW,
     "with-real-varied-scan": TRAIN_MIX_REAL_VARIED_SCAN,
+    "with-real-varied-scan-heavy": TRAIN_MIX_REAL_VARIED_SCAN_HEAVY,
 }
 # mixes drawn as interleaved streams: with --batch 2, every step holds one
 # clip of each (a drive and a clip of the synthetic mix), so the gradient
