@@ -323,8 +323,15 @@ def _speed_profile(rng, n: int, fps: float, v_max: float = 10.0, accel: float = 
     return out
 
 
-# + real:NAME (REAL)
 TRAJECTORIES = ("drive", "drive-varied", "handheld", "handheld-slow", "handheld-scan", "quadruped", "orbit")
+# (and real:NAME, the recorded trajectories of REAL)
+
+# real handheld captures' speeds (m/s; 7-Scenes: ~0.2 median), drawn log-uniform
+HANDHELD_SPEED = (0.1, 0.8)
+
+
+def _handheld_speed(rng) -> float:
+    return float(np.exp(rng.uniform(*np.log(HANDHELD_SPEED))))
 
 # handheld-scan: where the camera looks from its own centre, per scene: the distance of
 # the point it keeps looking at (m), and how far the camera wanders about its centre (m)
@@ -342,15 +349,15 @@ def _scan(rng, n: int, fps: float, scene_name: str) -> np.ndarray:
         raise ValueError(f"handheld-scan needs an enclosed or open scene: one of {sorted(SCAN_LOOK)}")
     near, far, wander = SCAN_LOOK[scene_name]
     ax, ay = WALK_AREA[scene_name]
-    speed = float(np.exp(rng.uniform(np.log(0.1), np.log(0.8))))
+    speed = _handheld_speed(rng)
     corr = int(fps * rng.uniform(1.0, 2.5))
     path = np.stack([_smooth_noise(rng, n, 1.0, corr) for _ in range(3)], 1) * [1.0, 1.0, 0.5]
     v = np.linalg.norm(np.diff(path, axis=0), axis=1) * fps
     path *= speed / max(float(np.median(v)), 1e-9)
     centre = np.r_[rng.uniform(-0.5, 0.5, 2) * [ax, ay], 1.4]
     lim = np.array([ax, ay, 0.5])
-    pos = centre + lim * np.tanh(path / lim)  # the free area's box, softly; also bounds the wander
-    pos[:, :2] = centre[:2] + np.clip(pos[:, :2] - centre[:2], -wander, wander)
+    pos = centre + lim * np.tanh(path / lim)  # inside the free area's box, softly
+    pos[:, :2] = centre[:2] + np.clip(pos[:, :2] - centre[:2], -wander, wander)  # and near its centre
     yaw = rng.uniform(-np.pi, np.pi) + _smooth_noise(rng, n, 0.6, int(fps * 3))
     dist = rng.uniform(near, far)
     look = np.stack([np.cos(yaw), np.sin(yaw), np.zeros(n)], 1) * dist
@@ -396,7 +403,7 @@ def make_trajectory(kind: str, n: int, fps: float, seed: int, scene_name: str, s
         # 0.22 m/s median at 47 deg/s; the walk here 0.5-1.2 m/s at ~27 deg/s):
         # speeds log-uniform in 0.1-0.8 m/s, the look-around jitter twice as wide
         slow = kind == "handheld-slow"
-        speed = float(np.exp(rng.uniform(np.log(0.1), np.log(0.8)))) if slow else rng.uniform(0.5, 1.2)
+        speed = _handheld_speed(rng) if slow else rng.uniform(0.5, 1.2)
         look = 2.0 if slow else 1.0
         pos, head = _walk(rng, n, fps, speed, scene_name, 0.03)
         pos += [0, 0, 1.5]
