@@ -333,6 +333,7 @@ HANDHELD_SPEED = (0.1, 0.8)
 def _handheld_speed(rng) -> float:
     return float(np.exp(rng.uniform(*np.log(HANDHELD_SPEED))))
 
+
 # handheld-scan: where the camera looks from its own centre, per scene: the distance of
 # the point it keeps looking at (m), and how far the camera wanders about its centre (m)
 SCAN_LOOK = {"room": (1.5, 3.5, 1.2), "field": (2.0, 8.0, 3.0)}
