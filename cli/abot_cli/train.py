@@ -360,6 +360,13 @@ def add_commands(sub) -> None:
         "the scale drift Sim(3)-aligned RPE_t sees, not the clip's own scale)",
     )
     t.add_argument(
+        "--w-dir",
+        type=float,
+        default=None,
+        help="stages I-II: weight of the step-direction loss (1 - cos between each adjacent step's predicted and true "
+        "translation; scale-free, so sideways handheld steps weigh as much as a street's)",
+    )
+    t.add_argument(
         "--conf-tau",
         type=float,
         default=None,

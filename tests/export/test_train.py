@@ -99,6 +99,35 @@ def test_step_consistency_loss_forgives_one_scale_per_clip_not_a_wandering_one()
     assert abs(L.step_consistency_loss(wander, T_world, eps=0.0).item() - 0.5 * np.log(2.0)) < 1e-9
 
 
+def test_step_direction_loss_scores_the_angle_not_the_length_and_skips_still_frames():
+    rel, T_world = _rel_and_world(5, 6)
+    assert L.step_direction_loss(rel, T_world, eps=0.0).item() < 1e-9
+    # any length, the same direction: nothing to learn here (step_length_loss scores it)
+    long = rel.clone()
+    long[..., :3, 3] *= 5.0
+    assert L.step_direction_loss(long, T_world, eps=0.0).item() < 1e-9
+    # every step backwards: 1 - cos(180 deg) = 2; sideways (a right angle): 1
+    back = rel.clone()
+    back[..., :3, 3] = -rel[..., :3, 3]
+    assert abs(L.step_direction_loss(back, T_world, eps=0.0).item() - 2.0) < 1e-9
+    side = rel.clone()
+    t = rel[..., :3, 3]
+    side[..., :3, 3] = torch.linalg.cross(t, torch.randn_like(t))
+    assert abs(L.step_direction_loss(side, T_world, eps=0.0).item() - 1.0) < 1e-9
+    # a still frame (true step 0) weighs nothing: turning its prediction around changes nothing
+    still = T_world.clone()
+    still = torch.cat([T_world[:, :3], T_world[:, 2:3], T_world[:, 3:-1]], dim=1)  # frame 3 = frame 2
+    a = L.step_direction_loss(rel, still).item()
+    flipped = rel.clone()
+    flipped[0, 2, :3, 3] *= -1
+    assert abs(L.step_direction_loss(flipped, still).item() - a) < 1e-9
+    # it turns a sideways step towards the truth: the gradient step lowers the loss
+    side.requires_grad_(True)
+    L.step_direction_loss(side, T_world, eps=0.0).backward()
+    moved = side.detach() - 1e-3 * side.grad
+    assert L.step_direction_loss(moved, T_world, eps=0.0).item() < 1.0
+
+
 def test_gap_weights_mean_one_and_grow_with_gap():
     i, j = L.pair_index(20, 12)
     w = L.gap_weights(j - i, 0.5)

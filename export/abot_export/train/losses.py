@@ -129,6 +129,28 @@ def step_consistency_loss(T_rel_pred: torch.Tensor, T_world_gt: torch.Tensor, ep
     return (r - r.mean(dim=1, keepdim=True)).abs().mean()
 
 
+def step_direction_loss(T_rel_pred: torch.Tensor, T_world_gt: torch.Tensor, eps: float = 2e-3) -> torch.Tensor:
+    """``1 - cos`` of the angle between each adjacent step's predicted and
+    true translation, averaged with weights ``|t_gt| / (|t_gt| + eps)`` (a
+    still frame has no direction to learn; ``eps`` in the clip unit).
+
+    The translation term of ``pose_loss`` is an L1 on steps of 0.3-1% of the
+    clip's depth on handheld footage: a step that points the wrong way costs
+    it as little as one of the wrong length, and a model taught by walks that
+    look where they go answers "forward" whatever the motion
+    (docs/training_log.md). This term is scale-free and bounded (0 to 2), so
+    a sideways step weighs as much in a room as on a street.
+    """
+    S = T_rel_pred.shape[1] + 1
+    idx = torch.arange(S - 1, device=T_rel_pred.device)
+    t_gt = gt_pairs(T_world_gt.to(T_rel_pred.dtype), idx, idx + 1)[..., :3, 3]
+    t_pred = T_rel_pred[..., :3, 3]
+    cos = F.cosine_similarity(t_pred, t_gt, dim=-1, eps=1e-12)
+    n = t_gt.norm(dim=-1)
+    w = n / (n + eps)
+    return ((1 - cos) * w).sum() / w.sum().clamp_min(1e-12)
+
+
 def smooth_loss(dw: torch.Tensor) -> torch.Tensor:
     """Magnitude plus temporal variation of the refiner residuals ``[B, S-1, 3]``."""
     mag = (dw**2).sum(-1).mean()

@@ -44,6 +44,7 @@ WEIGHTS = {
     "smooth": "w_smooth",
     "len": "w_len",
     "len_rel": "w_len_rel",
+    "dir": "w_dir",
     "flow": "w_flow",
     "conf": "w_conf",
 }
@@ -82,7 +83,7 @@ STAGES: dict[str, Stage] = {
         "I",
         trains=("",),
         frozen=("refiner.", *CONF_BRANCH),
-        losses=("pose", "pts", "normal", "len", "len_rel", "flow"),
+        losses=("pose", "pts", "normal", "len", "len_rel", "dir", "flow"),
         refine=False,
     ),
     "II": Stage(
@@ -90,7 +91,7 @@ STAGES: dict[str, Stage] = {
         trains=("",),
         frozen=CONF_BRANCH,
         own_lr=("refiner.",),
-        losses=("pose", "pts", "normal", "smooth", "len", "len_rel", "flow"),
+        losses=("pose", "pts", "normal", "smooth", "len", "len_rel", "dir", "flow"),
     ),
     "III": Stage("III", trains=CONF_BRANCH, losses=("conf",)),
 }
@@ -125,6 +126,7 @@ class TrainConfig:
     w_smooth: float = 0.1
     w_len: float = 0.0  # > 0: add the log step-length ratio of adjacent pairs (losses.step_length_loss)
     w_len_rel: float = 0.0  # > 0: add its wander inside the clip (losses.step_consistency_loss)
+    w_dir: float = 0.0  # > 0: add the adjacent steps' direction error (losses.step_direction_loss)
     w_pts: float = 0.5
     w_normal: float = 0.1
     w_conf: float = 1.0
@@ -152,7 +154,7 @@ class TrainConfig:
         st = STAGES[self.stage]
         if not any(getattr(self, WEIGHTS[t]) > 0 for t in st.losses):
             raise ValueError(f"stage {self.stage}: every loss it sums {st.losses} has weight 0; nothing would train")
-        off = [t for t in ("len", "len_rel", "flow") if getattr(self, WEIGHTS[t]) > 0 and t not in st.losses]
+        off = [t for t in ("len", "len_rel", "dir", "flow") if getattr(self, WEIGHTS[t]) > 0 and t not in st.losses]
         if off:
             raise ValueError(f"stage {self.stage} sums no {off} loss; set its weight to 0 or pick another stage")
 
@@ -240,6 +242,7 @@ def compute_losses(model: ABotRecon, batch: dict, tc: TrainConfig, probe=None) -
     # logged always; part of the graph only when part of the loss
     res["len"] = L.step_length_loss(T_rel if w["len"] > 0 else T_rel.detach(), T_gt)
     res["len_rel"] = L.step_consistency_loss(T_rel if w["len_rel"] > 0 else T_rel.detach(), T_gt)
+    res["dir"] = L.step_direction_loss(T_rel if w["dir"] > 0 else T_rel.detach(), T_gt)
     # collapse detector: how much the per-frame pose descriptor moves within a
     # clip, relative to its size (a pose path that ignores the images reads ~0)
     z = out["z"].detach().float()
