@@ -30,11 +30,14 @@ def export_model(
     step_smooth: float | None = None,
     input_fit: str = "cover",
     metric_check: str | None = None,
+    int8_graphs: str | None = None,
     progress=None,
 ) -> dict:
     """``abot-edge export`` as a function: a package in ``out`` from a
     ``checkpoint`` or from ``random_init`` weights of the preset ``config``;
-    ``metric_check``: an ``abot-edge validate`` JSON; -> the manifest."""
+    ``metric_check``: an ``abot-edge validate`` JSON; ``int8_graphs``: with
+    ``precision="int8"``, the graphs to quantize, comma-separated (default:
+    ``onnx_export.INT8_GRAPHS``); -> the manifest."""
     _need_export()
     from abot_export.checkpoint import file_sha256, load_checkpoint
     from abot_export.config import get_config
@@ -78,7 +81,16 @@ def export_model(
         step_smooth_s=step_smooth,
         input_fit=input_fit,
         metric_check=_metric_check(metric_check),
+        **_int8_graphs(int8_graphs, precision),
     )
+
+
+def _int8_graphs(spec: str | None, precision: str) -> dict:
+    if spec is None:
+        return {}
+    if precision != "int8":
+        raise AbotEdgeError(f"--int8-graphs needs --precision int8 (got {precision})")
+    return {"int8_graphs": tuple(g.strip() for g in spec.split(",") if g.strip())}
 
 
 def cmd_export(args) -> int:
@@ -97,6 +109,7 @@ def cmd_export(args) -> int:
         step_smooth=args.step_smooth,
         input_fit=args.input_fit,
         metric_check=args.metric_check,
+        int8_graphs=args.int8_graphs,
         progress=lambda g, s: print(f"  {g}: {s:.1f}s", file=sys.stderr),
     )
     sizes = {f: (Path(args.out) / f).stat().st_size for f in manifest["files"]}
@@ -178,8 +191,15 @@ def add_commands(sub) -> None:
         "--precision",
         default="fp32",
         choices=["fp32", "fp16", "int8"],
-        help="int8: dynamic quantization of the MatMul weights (onnxruntime.quantization); its accuracy against fp32 "
-        "is in docs/results/int8_default.json",
+        help="int8: dynamic quantization of the MatMul weights (onnxruntime.quantization) of the encoder and the "
+        "dense head (--int8-graphs); its accuracy against fp32 is in docs/results/int8_default.json",
+    )
+    e.add_argument(
+        "--int8-graphs",
+        default=None,
+        metavar="GRAPHS",
+        help="with --precision int8: the graphs to quantize, comma-separated (encoder, decoder_step, dense_head, "
+        "refiner; default encoder,dense_head: the decoder step quantized costs the street drives +30-80%% ATE)",
     )
     e.add_argument(
         "--map-conf",

@@ -37,9 +37,11 @@ TOLERANCE = {
     # tiny fp16 measured: pose 1.9e-3, points_rel 5.0e-3, conf 3.0e-3, dw 4.1e-4, trajectory 1.6e-2 (36 frames)
     "fp16": {"pose": 1e-2, "points_rel": 2e-2, "conf": 2e-2, "dw": 5e-3, "trajectory": 1e-1},
     # int8 (dynamic: MatMul weights as int8, activations at run time), the default
-    # checkpoint measured over 36 frames: pose 1.1e-3, points_rel 3.2e-2, conf 5.3e-2,
-    # dw 5.1e-4, ds 2.5e-2 (the step length's log residual), trajectory 1.0e-2
-    # (docs/results/int8_default.json); about twice that
+    # checkpoint measured over 36 frames with every graph quantized: pose 1.1e-3,
+    # points_rel 3.2e-2, conf 5.3e-2, dw 5.1e-4, ds 2.5e-2 (the step length's log
+    # residual), trajectory 1.0e-2; about twice that. With INT8_GRAPHS (the
+    # default): pose 4.8e-5, points_rel 2.7e-2, conf 5.5e-2, dw 1.5e-5, ds 1.5e-3,
+    # trajectory 3.8e-4 (docs/results/int8_default.json)
     "int8": {"pose": 5e-3, "points_rel": 6e-2, "conf": 1e-1, "dw": 5e-3, "ds": 5e-2, "trajectory": 5e-2},
 }
 SIZE_EXTERNAL = 1 << 30  # models over 1 GiB of fp32 weights use external data (protobuf limit 2 GiB)
@@ -56,10 +58,20 @@ def _convert_fp16(path: Path, external: bool) -> None:
     _save_proto(m16, path, external)
 
 
+# The graphs an int8 package quantizes by default. The decoder step (the pose
+# path) stays fp32: quantized, its per-frame pose moved by 0.06 deg and 0.4%
+# (median) from fp32's, which the held-out street drives integrate into +30-80%
+# ATE (mean +20%); with the encoder and the dense head alone quantized the
+# held-out mean ATE is within 1% (docs/results/int8_default.json).
+INT8_GRAPHS = ("encoder", "dense_head")
+
+
 def _quantize_int8(path: Path) -> None:
     """Dynamic int8 quantization (onnxruntime.quantization): the MatMul
-    weights stored as int8, activations quantized at run time; everything
-    else (norms, softmax, RoPE, the heads' small layers) stays fp32."""
+    weights stored as int8 (one scale per tensor: per channel, the dense
+    head's points were 2.7x further from fp32's on the default checkpoint),
+    activations quantized at run time; everything else (norms, softmax,
+    RoPE, the heads' small layers) stays fp32."""
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
     q = path.with_name(path.stem + ".int8.onnx")
@@ -106,6 +118,7 @@ def export_package(
     step_smooth_s: float | None = None,
     input_fit: str = "cover",
     metric_check: dict | None = None,
+    int8_graphs: tuple[str, ...] = INT8_GRAPHS,
 ) -> dict:
     """Export ``model`` as a package in ``out_dir``; returns the manifest.
     ``map_conf``: the confidence threshold this model's maps should keep
@@ -115,7 +128,9 @@ def export_package(
     ``run --step-smooth`` defaults to it). ``input_fit``: how the SDK fits a
     frame to the input (``abot_edge.preprocess.FITS``; the way the model's
     real training frames were fitted). ``metric_check``: how far the metres
-    held on real recordings (``abot_edge.package.metric_check_from``)."""
+    held on real recordings (``abot_edge.package.metric_check_from``).
+    ``int8_graphs``: with ``precision="int8"``, the graphs to quantize (the
+    rest stay fp32; ``INT8_GRAPHS`` by default)."""
     import onnx
     from abot_edge.package import SCHEMA_VERSION, check_map_conf, check_step_smooth, sha256_file
 
@@ -130,13 +145,18 @@ def export_package(
     if input_fit not in FITS:
         raise ValueError(f"unknown {input_fit=}; one of {FITS}")
     cfg: ModelConfig = model.cfg
+    specs = graph_specs(cfg)
+    if precision == "int8":
+        int8_graphs = tuple(int8_graphs)
+        unknown = sorted(set(int8_graphs) - set(specs))
+        if unknown or not int8_graphs:
+            raise ValueError(f"int8_graphs {unknown or '(none)'}: name some of {tuple(specs)}")
     out = Path(out_dir)
     tmp = out.with_name(out.name + ".partial")
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
     model = model.eval().float()
-    specs = graph_specs(cfg)
     # counted on the meta device: there attention decomposes into matmuls the
     # counter sees (CPU's fused SDPA kernel would be missed)
     with torch.device("meta"):
@@ -164,7 +184,7 @@ def export_package(
         del prog
         if precision == "fp16":
             _convert_fp16(path, external)
-        elif precision == "int8":
+        elif precision == "int8" and name in int8_graphs:
             _quantize_int8(path)
         ext = [p.name for p in tmp.glob(f"{name}.onnx.data")]
         graphs[name] = {
@@ -197,6 +217,7 @@ def export_package(
         "params": param_counts(model),
         "flops_per_frame": {"total": flops["per_frame"], "pose_only": flops["per_frame_pose_only"]},
         "tolerance": TOLERANCE[precision],
+        **({"int8_graphs": [g for g in specs if g in int8_graphs]} if precision == "int8" else {}),
         "exporter": {"torch": torch.__version__, "onnx": onnx.__version__, "export_seconds": timings},
     }
     if map_conf is not None:

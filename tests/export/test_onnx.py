@@ -150,23 +150,36 @@ def test_verify_scales_translation_and_point_errors_with_their_magnitude():
 
 
 def test_int8_package_is_quantized_and_verifies_within_stated_tolerance(tmp_path, tiny_package):
-    """``export --precision int8``: the MatMul weights stored as int8 (the
-    graphs shrink, DynamicQuantizeLinear / MatMulInteger in them), and the
-    trained default checkpoint's int8 package follows the PyTorch reference
-    within the int8 tolerance (random weights quantize far worse: tiny with
-    unit init is off by 0.13 in pose, so only the structure is checked there)."""
+    """``export --precision int8``: the MatMul weights of the chosen graphs
+    stored as int8 (those graphs shrink, DynamicQuantizeLinear /
+    MatMulInteger in them; by default the encoder and the dense head, the
+    decoder step stays fp32), and the trained default checkpoint's int8
+    package follows the PyTorch reference within the int8 tolerance (random
+    weights quantize far worse: tiny with unit init is off by 0.13 in pose, so
+    only the structure is checked there)."""
     import onnx
     from abot_export.checkpoint import file_sha256, load_checkpoint
     from abot_export.config import get_config
     from abot_export.model import build_model
-    from abot_export.onnx_export import TOLERANCE, export_package
+    from abot_export.onnx_export import INT8_GRAPHS, TOLERANCE, export_package
 
     model = build_model(get_config("tiny"), seed=7, init="unit")
-    export_package(model, tmp_path / "tiny8", "int8", source={"kind": "random-init", "seed": 7, "init": "unit"})
-    ops = {n.op_type for n in onnx.load(str(tmp_path / "tiny8" / "decoder_step.onnx")).graph.node}
-    assert {"DynamicQuantizeLinear", "MatMulInteger"} <= ops, ops
-    size = lambda d: (d / "decoder_step.onnx").stat().st_size  # noqa: E731
-    assert size(tmp_path / "tiny8") < 0.6 * size(tiny_package)  # tiny: 0.53 (its RoPE tables stay fp32)
+    src = {"kind": "random-init", "seed": 7, "init": "unit"}
+    ops = lambda d, g: {n.op_type for n in onnx.load(str(d / f"{g}.onnx")).graph.node}  # noqa: E731
+    size = lambda d, g: (d / f"{g}.onnx").stat().st_size  # noqa: E731
+    m = export_package(model, tmp_path / "tiny8", "int8", source=src)
+    assert m["int8_graphs"] == list(INT8_GRAPHS) == ["encoder", "dense_head"]
+    for g in INT8_GRAPHS:
+        assert {"DynamicQuantizeLinear", "MatMulInteger"} <= ops(tmp_path / "tiny8", g), g
+        assert size(tmp_path / "tiny8", g) < 0.7 * size(tiny_package, g), g
+    assert "MatMulInteger" not in ops(tmp_path / "tiny8", "decoder_step")
+    assert size(tmp_path / "tiny8", "decoder_step") == size(tiny_package, "decoder_step")
+    m = export_package(model, tmp_path / "tiny8d", "int8", source=src, int8_graphs=("decoder_step",))
+    assert m["int8_graphs"] == ["decoder_step"] and "MatMulInteger" in ops(tmp_path / "tiny8d", "decoder_step")
+    assert size(tmp_path / "tiny8d", "decoder_step") < 0.6 * size(tiny_package, "decoder_step")  # tiny: 0.53
+    assert "MatMulInteger" not in ops(tmp_path / "tiny8d", "encoder")
+    with pytest.raises(ValueError, match="pose_head"):
+        export_package(model, tmp_path / "bad", "int8", source=src, int8_graphs=("encoder", "pose_head"))
     ckpt = ROOT / "models" / "default.safetensors"
     if not ckpt.is_file():
         pytest.skip("no default checkpoint")
