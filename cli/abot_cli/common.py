@@ -62,9 +62,20 @@ def _sigterm_to_interrupt() -> None:
     signal.signal(signal.SIGTERM, handler)
 
 
-def track_mode(mode: str | None) -> str | None:
-    """``--track-refine`` -> the reconstructor's ``track_refine`` (None for off)."""
-    return None if mode in (None, "off") else mode
+def track_mode(mode: str | None, scale: int = 1):
+    """``--track-refine`` (and ``--track-scale``) -> the reconstructor's
+    ``track_refine``: None for off, the mode, or a ``TrackConfig`` when the
+    tracks run above the model input's resolution."""
+    if mode in (None, "off"):
+        return None
+    if scale == 1:
+        return mode
+    from abot_edge.tracks import TrackConfig
+
+    try:
+        return TrackConfig(mode=mode, max_scale=scale)
+    except ValueError as e:
+        raise AbotEdgeError(f"--track-scale {scale}: {e}") from None
 
 
 def step_smooth(v: float | None, default: float | str | None = None) -> float | str | None:

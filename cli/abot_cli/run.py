@@ -57,6 +57,7 @@ def run_stream(
     pose_only: bool = False,
     dense_every: int = 1,
     track_refine: str | None = "direction",
+    track_scale: int = 1,
     step_smooth: float | None = None,
     max_frames: int | None = None,
     stride: int = 1,
@@ -100,7 +101,7 @@ def run_stream(
         threads=threads,
         keep_image=loop_closure or not pose_only,
         descriptors=loop_closure,
-        track_refine=track_mode(track_refine),
+        track_refine=track_mode(track_refine, track_scale),
         step_smooth_s=step_smooth_setting(step_smooth, default="auto"),
     )
     lc = None
@@ -223,6 +224,7 @@ def run_stream(
             "provider": provider,
             "pose_only": pose_only,
             "track_refine": rec.track_cfg.mode if rec.track_cfg is not None else None,
+            "track_scale": rec.track_cfg.max_scale if rec.track_cfg is not None else None,
             "track_fallbacks": rec.stats["track_fallbacks"],
             "track_steps_shrunk": rec.stats["track_steps_shrunk"],  # the parallax check: a still camera
             "step_smooth_s": rec.step_filter.tau_s if rec.step_filter is not None else None,
@@ -305,6 +307,7 @@ RUN_OPTIONS = (
     "pose_only",
     "dense_every",
     "track_refine",
+    "track_scale",
     "step_smooth",
     "max_frames",
     "stride",
@@ -450,6 +453,15 @@ def add_commands(sub) -> None:
         choices=(*TRACK_MODES, "off"),
         help="correct each pose with KLT tracks on the model's depth (default direction; off: the model's poses as "
         "they are; see models/MODEL_CARD.md)",
+    )
+    r.add_argument(
+        "--track-scale",
+        type=int,
+        default=1,
+        metavar="N",
+        help="track on the camera frame at up to N times the model input's resolution (default 1: the input; "
+        "finer tracks stop a still camera dead and helped real handheld footage, not the simulator: "
+        "docs/evaluation.md)",
     )
     r.add_argument(
         "--step-smooth",

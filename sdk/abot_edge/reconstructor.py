@@ -351,8 +351,19 @@ class StreamingReconstructor:
     def prepare(self, image) -> np.ndarray:
         """Validate and convert a frame to the model input ``[H, W, 3]``
         float32 (raises ``InputError``; never touches the stream state)."""
+        return self._prepare(image)[0]
+
+    def _prepare(self, image) -> tuple[np.ndarray, np.ndarray | None]:
+        """The model input and the grey image the tracks run on (the same
+        window of the frame at ``TrackConfig.scale_for`` times the input's
+        size; ``None`` without track refinement)."""
         rgb = to_rgb_float(image, self.color)
-        return fit_to(rgb, self.H, self.W, self.package.input_fit)
+        fit = self.package.input_fit
+        frame = fit_to(rgb, self.H, self.W, fit)
+        if self.track_cfg is None:
+            return frame, None
+        k = self.track_cfg.scale_for(rgb.shape[0], rgb.shape[1], self.H, self.W)
+        return frame, to_gray_u8(frame if k == 1 else fit_to(rgb, k * self.H, k * self.W, fit))
 
     def step(self, image, timestamp: float | None = None, dense: bool | None = None) -> FrameResult:
         """Process one frame. Bad input raises ``InputError`` and leaves the
@@ -368,7 +379,7 @@ class StreamingReconstructor:
                 self.stats["skipped"] += 1
                 raise InputError(f"{timestamp=} is not after the previous frame's {self._last_ts}; frame dropped")
         try:
-            frame = self.prepare(image)
+            frame, gray = self._prepare(image)
         except InputError:
             self.stats["skipped"] += 1
             raise
@@ -382,11 +393,10 @@ class StreamingReconstructor:
             else:
                 self._image_prev[:] = self._image
         self._image[0] = frame.transpose(2, 0, 1)
-        klt = gray = None
-        if self.track_cfg is not None:
-            gray = to_gray_u8(frame)
-            if self._track_prev is not None:  # None on the first frame and after a reset
-                klt = self._track_pool.submit(klt_tracks, self._track_prev[0], gray, self.track_cfg)
+        klt = None
+        if gray is not None and self._track_prev is not None:  # None on the first frame and after a reset
+            k = gray.shape[0] // self.H
+            klt = self._track_pool.submit(klt_tracks, self._track_prev[0], gray, self.track_cfg, k)
         lat = {"encoder": self._enc.run()}
 
         n = self.index

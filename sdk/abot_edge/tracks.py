@@ -90,10 +90,19 @@ class TrackConfig:
     parallax_ratio: float = 0.3
     parallax_min_px: float = 0.3
     still_px: float = 0.1
+    max_scale: int = 1
 
     def __post_init__(self):
         if self.mode not in MODES:
             raise ValueError(f"unknown {self.mode=}; one of {MODES}")
+        if not (isinstance(self.max_scale, int) and 1 <= self.max_scale <= 8):
+            raise ValueError(f"max_scale={self.max_scale!r} must be an integer from 1 to 8")
+
+    def scale_for(self, h: int, w: int, H: int, W: int) -> int:
+        """The factor over the ``H x W`` model input the tracks of a ``h x w``
+        camera frame run at: as much of the camera's own resolution as it has
+        (the whole factor ``1 / fit scale``, rounded down), at most ``max_scale``."""
+        return int(max(1, min(self.max_scale, np.floor(min(h / H, w / W) + 1e-9))))
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -106,22 +115,33 @@ def to_gray_u8(frame: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(np.clip(frame * 255.0 + 0.5, 0, 255).astype(np.uint8), cv2.COLOR_RGB2GRAY)
 
 
-def klt_tracks(gray_prev: np.ndarray, gray_cur: np.ndarray, cfg: TrackConfig) -> tuple[np.ndarray, np.ndarray]:
+def klt_tracks(
+    gray_prev: np.ndarray, gray_cur: np.ndarray, cfg: TrackConfig, scale: int = 1
+) -> tuple[np.ndarray, np.ndarray]:
     """Corners of ``gray_prev`` and where they went in ``gray_cur``: two
     ``[N, 2]`` float64 arrays in OpenCV pixel coordinates (pixel i's centre at
-    i); only tracks that come back to within ``fb_px`` of their start."""
+    i); only tracks that come back to within ``fb_px`` of their start.
+    ``scale``: the images are the model input at ``scale`` times its size
+    (``TrackConfig.scale_for``); the tracks come back in the model input's
+    pixels. Two images of different sizes give no tracks."""
     import cv2
 
     empty = np.zeros((0, 2))
-    p0 = cv2.goodFeaturesToTrack(gray_prev, cfg.max_corners, cfg.quality, cfg.min_distance_px)
+    if gray_prev.shape != gray_cur.shape:
+        return empty, empty
+    p0 = cv2.goodFeaturesToTrack(gray_prev, cfg.max_corners, cfg.quality, cfg.min_distance_px * scale)
     if p0 is None:
         return empty, empty
-    lk = {"winSize": (cfg.window_px, cfg.window_px), "maxLevel": cfg.levels}
+    win = cfg.window_px * scale
+    lk = {"winSize": (win, win), "maxLevel": cfg.levels}
     p1, st, _ = cv2.calcOpticalFlowPyrLK(gray_prev, gray_cur, p0, None, **lk)
     pb, st2, _ = cv2.calcOpticalFlowPyrLK(gray_cur, gray_prev, p1, None, **lk)
     back = np.linalg.norm((pb - p0).reshape(-1, 2), axis=1)
-    ok = (st.ravel() == 1) & (st2.ravel() == 1) & (back < cfg.fb_px)
-    return p0.reshape(-1, 2)[ok].astype(np.float64), p1.reshape(-1, 2)[ok].astype(np.float64)
+    ok = (st.ravel() == 1) & (st2.ravel() == 1) & (back < cfg.fb_px * scale)
+    a, b = p0.reshape(-1, 2)[ok].astype(np.float64), p1.reshape(-1, 2)[ok].astype(np.float64)
+    if scale != 1:  # pixel centres: model pixel i is at i, so u = (u_s + 0.5) / s - 0.5
+        a, b = (a + 0.5) / scale - 0.5, (b + 0.5) / scale - 0.5
+    return a, b
 
 
 def refine_step(

@@ -1,5 +1,7 @@
 """Track refinement: KLT tracks on the model's depth correct its relative pose."""
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
@@ -7,6 +9,8 @@ from abot_edge import StreamingReconstructor
 from abot_edge.se3 import inv_T, make_T, so3_exp, so3_log
 from abot_edge.tracks import TrackConfig, klt_tracks, refine_step, to_gray_u8
 from abot_sim import SimCamera
+
+DEFAULT = Path(__file__).resolve().parents[2] / "models" / "default"
 
 
 def rot_deg(R):
@@ -78,6 +82,36 @@ def test_no_texture_or_no_focal_returns_the_model_pose():
     assert klt_tracks(flat, flat, TrackConfig())[0].shape == (0, 2)
 
 
+def test_tracks_at_a_multiple_of_the_input_come_back_in_input_pixels_and_are_finer():
+    """``klt_tracks(..., scale=k)`` on images k times the model input's size:
+    the tracks in the input's pixels (a known shift of 2.4 / -1.2 px at 3x is
+    0.8 / -0.4 px there), closer to the truth than tracks on the same images
+    fitted down to the input; ``scale_for`` takes as much of the camera's
+    resolution as it has, rounded down, up to ``max_scale``."""
+    cam = SimCamera("room", "handheld", n_frames=2, width=672, height=378, seed=5)
+    big = cv2.cvtColor(cam.frame_with_gt(0)["image"], cv2.COLOR_RGB2GRAY)
+    shift = np.array([2.4, -1.2])
+    M = np.float64([[1, 0, shift[0]], [0, 1, shift[1]]])
+    moved = cv2.warpAffine(big, M, big.shape[::-1], flags=cv2.INTER_CUBIC)
+    cfg = TrackConfig()
+    a, b = klt_tracks(big, moved, cfg, scale=3)
+    inside = (a[:, 0] > 2) & (a[:, 0] < 221) & (a[:, 1] > 2) & (a[:, 1] < 123)
+    assert inside.sum() >= 100 and a.max(0)[0] < 224 and a.max(0)[1] < 126
+    err3 = np.median(np.linalg.norm((b - a)[inside] - shift / 3, axis=1))
+    small = [cv2.resize(x, (224, 126), interpolation=cv2.INTER_AREA) for x in (big, moved)]
+    a1, b1 = klt_tracks(*small, cfg)
+    err1 = np.median(np.linalg.norm((b1 - a1) - shift / 3, axis=1))
+    assert err3 < 0.03 and err3 < 0.5 * err1, (err3, err1)  # measured 0.016 against 0.073
+    assert klt_tracks(big, small[1], cfg, scale=3)[0].shape == (0, 2)  # sizes differ: no tracks
+    assert TrackConfig().scale_for(480, 640, 126, 224) == 1
+    assert TrackConfig(max_scale=3).scale_for(480, 640, 126, 224) == 2  # 640 / 224 = 2.86
+    assert TrackConfig(max_scale=3).scale_for(378, 672, 126, 224) == 3
+    assert TrackConfig(max_scale=3).scale_for(1080, 1920, 126, 224) == 3
+    assert TrackConfig(max_scale=3).scale_for(100, 150, 126, 224) == 1
+    with pytest.raises(ValueError, match="max_scale"):
+        TrackConfig(max_scale=0)
+
+
 def test_unknown_mode_is_a_clear_error():
     with pytest.raises(ValueError, match="mode"):
         TrackConfig(mode="translation")
@@ -133,3 +167,36 @@ def test_tracking_beside_the_graphs_gives_what_tracking_after_them_gives(tiny_pa
             want, info = refine_step(g_prev, to_gray_u8(r.image), z_prev, f_prev, r.tracks["T_model"], rec.track_cfg)
             assert np.array_equal(r.T_prev_cur, want) and info["used"] == r.tracks["used"]
     assert rec._track_pool is None  # close() stopped the tracking thread
+
+
+def test_tracks_at_the_cameras_resolution_follow_the_same_frames_and_survive_a_size_change():
+    """``max_scale`` 3 on a 672x378 camera: the tracks run on the frame at 3x
+    the input (the same window), and the refined step is ``refine_step`` on
+    those tracks brought to the input's pixels; a frame of another size in
+    the stream gives no tracks for that pair (a counted fallback), not an
+    error. The shipped package (random weights fit no focal to track with)."""
+    from abot_edge.preprocess import fit_to
+
+    cam = SimCamera("room", "handheld", n_frames=5, width=672, height=378, seed=23)
+    cfg = TrackConfig(mode="direction", max_scale=3)
+    imgs = [f.image for f in cam]
+    with StreamingReconstructor(DEFAULT, track_refine=cfg, keep_image=True) as rec:
+        assert (rec.H, rec.W) == (126, 224)
+        for k, im in enumerate(imgs):
+            before = rec._track_prev
+            r = rec.step(im)
+            assert rec._track_prev[0].shape == (378, 672)
+            if k == 0:
+                continue
+            g_prev, z_prev, f_prev = before
+            g_cur = to_gray_u8(fit_to(im.astype(np.float32) / 255, 378, 672, rec.package.input_fit))
+            tracks = klt_tracks(g_prev, g_cur, cfg, 3)
+            want, info = refine_step(g_prev, g_cur, z_prev, f_prev, r.tracks["T_model"], cfg, tracks)
+            assert np.array_equal(r.T_prev_cur, want) and info["used"] == r.tracks["used"] > 50
+            assert r.tracks["tracks"] == len(tracks[0])
+        fallbacks = rec.stats["track_fallbacks"]
+        small = [cv2.resize(im, (224, 126), interpolation=cv2.INTER_AREA) for im in imgs[:2]]
+        r = rec.step(small[0])
+        assert r.tracks["used"] == 0 and rec.stats["track_fallbacks"] == fallbacks + 1
+        assert rec._track_prev[0].shape == (126, 224)  # 224x126 is the input's own size
+        assert rec.step(small[1]).tracks["used"] > 50
