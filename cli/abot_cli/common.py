@@ -63,17 +63,12 @@ def _sigterm_to_interrupt() -> None:
 
 
 def track_mode(mode: str | None, scale: int = 1):
-    """``--track-refine`` (and ``--track-scale``) -> the reconstructor's
-    ``track_refine``: None for off, the mode, or a ``TrackConfig`` when the
-    tracks run above the model input's resolution."""
-    if mode in (None, "off"):
-        return None
-    if scale == 1:
-        return mode
-    from abot_edge.tracks import TrackConfig
+    """``--track-refine`` and ``--track-scale`` -> the reconstructor's
+    ``track_refine`` (``abot_edge.tracks.track_setting``; None for off)."""
+    from abot_edge.tracks import track_setting
 
     try:
-        return TrackConfig(mode=mode, max_scale=scale)
+        return track_setting(mode, scale)
     except ValueError as e:
         raise AbotEdgeError(f"--track-scale {scale}: {e}") from None
 

@@ -45,6 +45,7 @@ def cmd_heldout(args) -> int:
         refiner=not args.no_refiner,
         fps=args.fps,
         track_refine=track_mode(getattr(args, "track_refine", None)),
+        track_scale=_track_scale(args),
         step_smooth_s=step_smooth(args.step_smooth),
         camera=_camera(args.camera),
         **({"seed_base": args.seed_base} if args.seed_base is not None else {}),
@@ -68,12 +69,21 @@ def cmd_validate(args) -> int:
         print(f"abot-edge validate: {row['name']} done ({len(done)}/{len(recs)})", file=sys.stderr)
 
     try:
-        res = validate(args.model, recs, vo=not args.no_vo, progress=progress)
+        res = validate(args.model, recs, vo=not args.no_vo, progress=progress, track_scale=_track_scale(args))
     except ValueError as e:
         raise AbotEdgeError(f"validate: {e}") from None
     res["markdown"] = markdown(res)
     print(res["markdown"], file=sys.stderr)
     return _emit(res, args.out)
+
+
+def _track_scale(args) -> int:
+    """``--track-scale``, checked before minutes of streaming."""
+    track_mode("direction", args.track_scale)  # raises the flag's own error
+    return args.track_scale
+
+
+TRACK_SCALE_HELP = "the KLT tracks at up to N times the model input's resolution (run --track-scale; default 1)"
 
 
 def _sequences(spec: str) -> list[tuple[str, str]]:
@@ -231,6 +241,7 @@ def add_commands(sub) -> None:
     ho.add_argument(
         "--track-refine", default=None, choices=(*TRACK_MODES, "off"), help="the SDK's KLT track refinement"
     )
+    ho.add_argument("--track-scale", type=int, default=1, metavar="N", help=TRACK_SCALE_HELP)
     ho.add_argument("--step-smooth", type=float, default=None, help=STEP_SMOOTH_HELP + " (default off)")
     ho.add_argument(
         "--sequences",
@@ -308,6 +319,7 @@ def add_commands(sub) -> None:
         help="a dataset folder with ground truth, frames A..B-1 (repeatable)",
     )
     va.add_argument("--no-vo", action="store_true", help="skip the classical VO baseline")
+    va.add_argument("--track-scale", type=int, default=1, metavar="N", help="the pipeline's " + TRACK_SCALE_HELP)
     va.add_argument("--out", default=None, help="write the JSON report here too")
     va.set_defaults(fn=cmd_validate)
 

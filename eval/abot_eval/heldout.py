@@ -13,6 +13,7 @@ import numpy as np
 from abot_edge import StreamingReconstructor
 from abot_edge.package import load_package
 from abot_edge.se3 import compose_steps, make_T, relative_steps, so3_log
+from abot_edge.tracks import track_setting
 from abot_eval.metrics import constant_velocity, evaluate
 from abot_sim import SimCamera
 
@@ -201,14 +202,16 @@ def evaluate_sequence(
     track_refine: str | None = None,
     step_smooth_s: float | None = None,
     fov_deg: float = 70.0,
+    track_scale: int = 1,
 ) -> dict:
     """One held-out sequence (``fps``: the camera's rate; the published
     table is at 15; ``width``, ``height``, ``fov_deg``: the simulated camera,
     which the SDK fits to the package's input as it fits any camera).
     ``recon_every=n`` also scores the dense points of every n-th frame
     (rendered at the package resolution so pixels correspond).
-    ``track_refine``: the SDK's track refinement mode (None: off);
-    ``step_smooth_s``: the SDK's step-length filter (None: off)."""
+    ``track_refine``: the SDK's track refinement mode (None: off) at
+    ``track_scale`` (``TrackConfig.max_scale``); ``step_smooth_s``: the SDK's
+    step-length filter (None: off)."""
     if recon_every:
         pkg = load_package(model_dir)
         width, height = pkg.width, pkg.height
@@ -222,7 +225,7 @@ def evaluate_sequence(
         pose_only=not recon_every,
         dense_every=max(1, recon_every),
         refiner=refiner,
-        track_refine=track_refine,
+        track_refine=track_setting(track_refine, track_scale),
         step_smooth_s=step_smooth_s,
     ) as rec:
         T_est = []
@@ -294,6 +297,7 @@ def heldout_table(
     seed_base: int = HELDOUT_SEED_BASE,
     step_smooth_s: float | None = None,
     camera: tuple[int, int, float] | None = None,
+    track_scale: int = 1,
 ) -> dict:
     """Sequence ``k``'s seed ``s`` is ``seed_base + 100 k + s``; the published
     table is the default ``sequences`` from ``HELDOUT_SEED_BASE``. ``camera``:
@@ -318,6 +322,7 @@ def heldout_table(
                     fps=fps,
                     track_refine=track_refine,
                     step_smooth_s=step_smooth_s,
+                    track_scale=track_scale,
                     **({"width": camera[0], "height": camera[1], "fov_deg": camera[2]} if camera else {}),
                 )
             )
@@ -348,6 +353,7 @@ def heldout_table(
         "units": load_package(model_dir, verify_checksums=False).units,
         "refiner": refiner,
         "track_refine": track_refine,
+        "track_scale": track_scale if track_refine else None,
         "step_smooth_s": step_smooth_s,
         "seed_base": seed_base,
         "camera": list(camera) if camera else None,

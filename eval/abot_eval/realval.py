@@ -16,6 +16,7 @@ import logging
 import numpy as np
 from abot_devices.datasets import open_layout
 from abot_edge import StreamingReconstructor
+from abot_edge.tracks import track_setting
 from abot_eval.metrics import constant_velocity, evaluate
 
 from .heldout import classical_vo, pose_response
@@ -26,8 +27,9 @@ KEEP = ("ate_rmse", "rpe_t", "rpe_r", "scale")
 METHODS = ("model", "pipeline", "constant_velocity", "classical_vo")
 
 
-def _stream(model_dir, images, t, pipeline: bool) -> np.ndarray:
-    kw = {"track_refine": "direction", "step_smooth_s": "auto"} if pipeline else {"track_refine": None}
+def _stream(model_dir, images, t, pipeline: bool, track_scale: int = 1) -> np.ndarray:
+    kw = {"track_refine": track_setting("direction", track_scale), "step_smooth_s": "auto"}
+    kw = kw if pipeline else {"track_refine": None}
     with StreamingReconstructor(model_dir, pose_only=not pipeline, **kw) as rec:
         return np.stack([rec.step(img, timestamp=float(ti)).T_world_cam for img, ti in zip(images, t, strict=True)])
 
@@ -42,7 +44,7 @@ def wander(T: np.ndarray) -> dict:
     }
 
 
-def validate_recording(model_dir, spec: str, name: str | None = None, vo: bool = True) -> dict:
+def validate_recording(model_dir, spec: str, name: str | None = None, vo: bool = True, track_scale: int = 1) -> dict:
     """One recording ``DIR[@A:B]``: every method's Sim(3) ATE / RPE_t / RPE_r
     (gap 1) and scale, or for a still camera how far each wanders."""
     seq = open_layout(spec)
@@ -61,7 +63,7 @@ def validate_recording(model_dir, spec: str, name: str | None = None, vo: bool =
     imgs = [im for _, im in images]
     t = seq.t_ns[idx] * 1e-9
     T_gt = seq.poses[idx]
-    est = {"model": _stream(model_dir, imgs, t, False), "pipeline": _stream(model_dir, imgs, t, True)}
+    est = {"model": _stream(model_dir, imgs, t, False), "pipeline": _stream(model_dir, imgs, t, True, track_scale)}
     est["constant_velocity"] = constant_velocity(T_gt)
     if vo:
         est["classical_vo"] = classical_vo(imgs, seq.K_px)
@@ -91,12 +93,15 @@ def validate_recording(model_dir, spec: str, name: str | None = None, vo: bool =
     return row
 
 
-def validate(model_dir, recordings: list[tuple[str, str]], vo: bool = True, progress=None) -> dict:
+def validate(
+    model_dir, recordings: list[tuple[str, str]], vo: bool = True, progress=None, track_scale: int = 1
+) -> dict:
     """Every ``(name, spec)`` recording; ``targets`` says which of the
-    project's bars each moving recording meets."""
+    project's bars each moving recording meets. ``track_scale``: the
+    pipeline's ``TrackConfig.max_scale``."""
     rows = []
     for name, spec in recordings:
-        rows.append(validate_recording(model_dir, spec, name, vo))
+        rows.append(validate_recording(model_dir, spec, name, vo, track_scale))
         if progress is not None:
             progress(rows[-1])
     return {"model_dir": str(model_dir), "recordings": rows, "targets": targets(rows)}

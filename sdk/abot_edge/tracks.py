@@ -108,6 +108,14 @@ class TrackConfig:
         return asdict(self)
 
 
+def track_setting(mode: str | None, max_scale: int = 1) -> str | TrackConfig | None:
+    """The reconstructor's ``track_refine`` for a mode (None / "off": no
+    tracks) and a track resolution (``TrackConfig.max_scale``)."""
+    if mode in (None, "off"):
+        return None
+    return mode if max_scale == 1 else TrackConfig(mode=mode, max_scale=max_scale)
+
+
 def to_gray_u8(frame: np.ndarray) -> np.ndarray:
     """Model input ``[H, W, 3]`` float RGB in [0, 1] -> ``[H, W]`` uint8."""
     import cv2
