@@ -130,7 +130,8 @@ def klt_tracks(
     ``[N, 2]`` float64 arrays in OpenCV pixel coordinates (pixel i's centre at
     i); only tracks that come back to within ``fb_px`` of their start.
     ``scale``: the images are the model input at ``scale`` times its size
-    (``TrackConfig.scale_for``); the tracks come back in the model input's
+    (``TrackConfig.scale_for``): the corner spacing, the window and
+    ``fb_px`` scale with them, and the tracks come back in the model input's
     pixels. Two images of different sizes give no tracks."""
     import cv2
 
