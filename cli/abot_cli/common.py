@@ -62,15 +62,23 @@ def _sigterm_to_interrupt() -> None:
     signal.signal(signal.SIGTERM, handler)
 
 
+def check_track_scale(scale: int) -> int:
+    """``--track-scale`` as told, or a clear error (before minutes of streaming)."""
+    from abot_edge.tracks import TrackConfig
+
+    try:
+        TrackConfig(max_scale=scale)
+    except ValueError as e:
+        raise AbotEdgeError(f"--track-scale {scale}: {e}") from None
+    return scale
+
+
 def track_mode(mode: str | None, scale: int = 1):
     """``--track-refine`` and ``--track-scale`` -> the reconstructor's
     ``track_refine`` (``abot_edge.tracks.track_setting``; None for off)."""
     from abot_edge.tracks import track_setting
 
-    try:
-        return track_setting(mode, scale)
-    except ValueError as e:
-        raise AbotEdgeError(f"--track-scale {scale}: {e}") from None
+    return track_setting(mode, check_track_scale(scale))
 
 
 def step_smooth(v: float | None, default: float | str | None = None) -> float | str | None:

@@ -9,7 +9,7 @@ from pathlib import Path
 from abot_edge.errors import AbotEdgeError, InputError
 from abot_edge.tracks import MODES as TRACK_MODES
 
-from .common import STEP_SMOOTH_HELP, step_smooth, track_mode
+from .common import STEP_SMOOTH_HELP, check_track_scale, step_smooth, track_mode
 
 
 def _emit(res: dict, out: str | None) -> int:
@@ -45,7 +45,7 @@ def cmd_heldout(args) -> int:
         refiner=not args.no_refiner,
         fps=args.fps,
         track_refine=track_mode(getattr(args, "track_refine", None)),
-        track_scale=_track_scale(args),
+        track_scale=check_track_scale(args.track_scale),
         step_smooth_s=step_smooth(args.step_smooth),
         camera=_camera(args.camera),
         **({"seed_base": args.seed_base} if args.seed_base is not None else {}),
@@ -68,19 +68,14 @@ def cmd_validate(args) -> int:
         done.append(row["name"])
         print(f"abot-edge validate: {row['name']} done ({len(done)}/{len(recs)})", file=sys.stderr)
 
+    scale = check_track_scale(args.track_scale)
     try:
-        res = validate(args.model, recs, vo=not args.no_vo, progress=progress, track_scale=_track_scale(args))
+        res = validate(args.model, recs, vo=not args.no_vo, progress=progress, track_scale=scale)
     except ValueError as e:
         raise AbotEdgeError(f"validate: {e}") from None
     res["markdown"] = markdown(res)
     print(res["markdown"], file=sys.stderr)
     return _emit(res, args.out)
-
-
-def _track_scale(args) -> int:
-    """``--track-scale``, checked before minutes of streaming."""
-    track_mode("direction", args.track_scale)  # raises the flag's own error
-    return args.track_scale
 
 
 TRACK_SCALE_HELP = "the KLT tracks at up to N times the model input's resolution (run --track-scale; default 1)"

@@ -81,16 +81,16 @@ def export_model(
         step_smooth_s=step_smooth,
         input_fit=input_fit,
         metric_check=_metric_check(metric_check),
-        **_int8_graphs(int8_graphs, precision),
+        int8_graphs=_int8_graphs(int8_graphs, precision),
     )
 
 
-def _int8_graphs(spec: str | None, precision: str) -> dict:
+def _int8_graphs(spec: str | None, precision: str) -> tuple[str, ...] | None:
     if spec is None:
-        return {}
+        return None
     if precision != "int8":
         raise AbotEdgeError(f"--int8-graphs needs --precision int8 (got {precision})")
-    return {"int8_graphs": tuple(g.strip() for g in spec.split(",") if g.strip())}
+    return tuple(g.strip() for g in spec.split(",") if g.strip())
 
 
 def cmd_export(args) -> int:

@@ -28,8 +28,10 @@ METHODS = ("model", "pipeline", "constant_velocity", "classical_vo")
 
 
 def _stream(model_dir, images, t, pipeline: bool, track_scale: int = 1) -> np.ndarray:
-    kw = {"track_refine": track_setting("direction", track_scale), "step_smooth_s": "auto"}
-    kw = kw if pipeline else {"track_refine": None}
+    if pipeline:
+        kw = {"track_refine": track_setting("direction", track_scale), "step_smooth_s": "auto"}
+    else:
+        kw = {"track_refine": None}
     with StreamingReconstructor(model_dir, pose_only=not pipeline, **kw) as rec:
         return np.stack([rec.step(img, timestamp=float(ti)).T_world_cam for img, ti in zip(images, t, strict=True)])
 

@@ -118,7 +118,7 @@ def export_package(
     step_smooth_s: float | None = None,
     input_fit: str = "cover",
     metric_check: dict | None = None,
-    int8_graphs: tuple[str, ...] = INT8_GRAPHS,
+    int8_graphs: tuple[str, ...] | None = None,
 ) -> dict:
     """Export ``model`` as a package in ``out_dir``; returns the manifest.
     ``map_conf``: the confidence threshold this model's maps should keep
@@ -130,7 +130,7 @@ def export_package(
     real training frames were fitted). ``metric_check``: how far the metres
     held on real recordings (``abot_edge.package.metric_check_from``).
     ``int8_graphs``: with ``precision="int8"``, the graphs to quantize (the
-    rest stay fp32; ``INT8_GRAPHS`` by default)."""
+    rest stay fp32; None: ``INT8_GRAPHS``)."""
     import onnx
     from abot_edge.package import SCHEMA_VERSION, check_map_conf, check_step_smooth, sha256_file
 
@@ -147,7 +147,7 @@ def export_package(
     cfg: ModelConfig = model.cfg
     specs = graph_specs(cfg)
     if precision == "int8":
-        int8_graphs = tuple(int8_graphs)
+        int8_graphs = INT8_GRAPHS if int8_graphs is None else tuple(int8_graphs)
         unknown = sorted(set(int8_graphs) - set(specs))
         if unknown or not int8_graphs:
             raise ValueError(f"int8_graphs {unknown or '(none)'}: name some of {tuple(specs)}")

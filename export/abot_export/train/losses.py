@@ -92,13 +92,17 @@ def pose_loss(
     return {"pose": loss, "pose_trans": l_t.mean().detach(), "pose_rot_deg": torch.rad2deg(l_r).mean().detach()}
 
 
+def adjacent_gt_steps(T_rel_pred: torch.Tensor, T_world_gt: torch.Tensor) -> torch.Tensor:
+    """The true translation of every adjacent pair ``[B, S-1, 3]`` (in the
+    previous camera's frame), beside the predicted ``T_rel_pred [B, S-1, 4, 4]``."""
+    idx = torch.arange(T_rel_pred.shape[1], device=T_rel_pred.device)
+    return gt_pairs(T_world_gt.to(T_rel_pred.dtype), idx, idx + 1)[..., :3, 3]
+
+
 def log_step_ratio(T_rel_pred: torch.Tensor, T_world_gt: torch.Tensor, eps: float = 2e-3) -> torch.Tensor:
     """``log((|t_pred| + eps) / (|t_gt| + eps))`` of every adjacent pair ``[B, S-1]``."""
-    S = T_rel_pred.shape[1] + 1
-    idx = torch.arange(S - 1, device=T_rel_pred.device)
-    T_gt = gt_pairs(T_world_gt.to(T_rel_pred.dtype), idx, idx + 1)
     l_pred = T_rel_pred[..., :3, 3].norm(dim=-1)
-    l_gt = T_gt[..., :3, 3].norm(dim=-1)
+    l_gt = adjacent_gt_steps(T_rel_pred, T_world_gt).norm(dim=-1)
     return torch.log((l_pred + eps) / (l_gt + eps))
 
 
@@ -141,9 +145,7 @@ def step_direction_loss(T_rel_pred: torch.Tensor, T_world_gt: torch.Tensor, eps:
     (docs/training_log.md). This term is scale-free and bounded (0 to 2), so
     a sideways step weighs as much in a room as on a street.
     """
-    S = T_rel_pred.shape[1] + 1
-    idx = torch.arange(S - 1, device=T_rel_pred.device)
-    t_gt = gt_pairs(T_world_gt.to(T_rel_pred.dtype), idx, idx + 1)[..., :3, 3]
+    t_gt = adjacent_gt_steps(T_rel_pred, T_world_gt)
     t_pred = T_rel_pred[..., :3, 3]
     cos = F.cosine_similarity(t_pred, t_gt, dim=-1, eps=1e-12)
     n = t_gt.norm(dim=-1)
