@@ -114,7 +114,10 @@ def cmd_bench(args) -> int:
 
     if args.pipeline:
         return _emit(
-            run_pipeline_bench(args.model, frames=args.frames, provider=args.provider, threads=args.threads), args.out
+            run_pipeline_bench(
+                args.model, frames=args.frames, provider=args.provider, threads=args.threads, lookahead=args.lookahead
+            ),
+            args.out,
         )
     reference, torch_note = (None, None) if args.no_torch else _torch_reference(args.model, args.checkpoint)
     res = run_bench(
@@ -129,6 +132,7 @@ def cmd_bench(args) -> int:
         reference=reference,
         torch_note=torch_note,
         track_refine=track_mode(getattr(args, "track_refine", None)),
+        lookahead=args.lookahead,
     )
     return _emit(res, args.out)
 
@@ -268,6 +272,12 @@ def add_commands(sub) -> None:
         action="store_true",
         help="run's pipeline as a user runs it (tracks, filter, dense, map, writers; decode excluded): pipeline_fps "
         "and the latency of each stage",
+    )
+    b.add_argument(
+        "--lookahead",
+        action="store_true",
+        help="feed the frames through the SDK's stream() (the next frame encoded beside this one's decoder step; "
+        "one thread per session unless --threads) instead of step() per frame",
     )
     b.add_argument("--provider", default="cpu")
     b.add_argument("--threads", type=int, default=None)

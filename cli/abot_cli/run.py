@@ -75,6 +75,7 @@ def run_stream(
     lc_model: str = "se3",
     lc_budget_mb: float = 256.0,
     lc_keyframe_every: int = 3,
+    lookahead: str = "auto",
 ) -> dict:
     """``abot-edge run`` as a function: ``source`` (any ``open_source`` spec)
     through the package ``model`` into the folder ``out``; -> the summary
@@ -82,23 +83,35 @@ def run_stream(
     even when the run is interrupted (Ctrl-C, SIGTERM, a source that dies).
     ``track_refine``: a ``tracks.MODES`` mode or None / "off"; ``step_smooth``:
     seconds (0: off; None: the package's own); ``conf``: the map threshold
-    (None: the package's ``map_conf``); the rest as ``abot-edge run --help``."""
+    (None: the package's ``map_conf``); ``lookahead``: "on" feeds the
+    frames through ``StreamingReconstructor.stream`` (the next frame encoded
+    beside this one's decoder step; one thread per session unless
+    ``threads``), "off" steps frame by frame, "auto" is "on" for recorded
+    sources and "off" for live ones (a camera's next frame is not there yet:
+    lookahead would hold each pose back by a frame); the rest as
+    ``abot-edge run --help``."""
     spec = source
     import numpy as np
     from abot_devices import open_source
     from abot_edge.mapping import MapInserter, VoxelMap
+    from abot_edge.package import load_package
     from abot_edge.reconstructor import StreamingReconstructor
     from abot_edge.writers import TrajectoryWriter, write_frame_npz, write_ply
 
+    if lookahead not in LOOKAHEAD:
+        raise AbotEdgeError(f"lookahead={lookahead!r}: one of {', '.join(LOOKAHEAD)}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    load_package(model, verify_checksums=False)  # a bad package is the first error, before the source's
+    source = open_source(spec, layout=layout, topic=topic)
+    ahead = lookahead == "on" or (lookahead == "auto" and not getattr(source, "live", False))
     rec = StreamingReconstructor(
         model,
         provider=provider,
         pose_only=pose_only,
         dense_every=dense_every,
         fallback_to_cpu=fallback_cpu,
-        threads=threads,
+        threads=(threads or 1) if ahead else threads,
         keep_image=loop_closure or not pose_only,
         descriptors=loop_closure,
         track_refine=track_mode(track_refine, track_scale),
@@ -120,7 +133,6 @@ def run_stream(
     vmap = None if pose_only else VoxelMap(voxel_size=voxel, conf_threshold=conf)
     inserter = None if vmap is None else MapInserter(vmap)  # frame t's insert runs beside frame t+1's step
     traj = TrajectoryWriter(out / "trajectory_tum.txt", out / "trajectory_kitti.txt")
-    source = open_source(spec, layout=layout, topic=topic)
     if hasattr(source, "render") and max_frames is not None:
         source.n_frames = min(source.n_frames, max_frames * stride)  # render only what is used
     # the simulator and the dataset layouts with poses: ground truth beside the estimate
@@ -150,22 +162,11 @@ def run_stream(
     status, error = "completed", None
     t0 = time.perf_counter()
     progress = _Progress(max_frames, "abot-edge run")
-    n_in = 0
     _sigterm_to_interrupt()
     try:
         with source:
-            for frame in source:
-                if max_frames is not None and rec.stats["frames"] >= max_frames:
-                    break
-                n_in += 1
-                if (n_in - 1) % stride:
-                    continue
-                try:
-                    res = rec.step(frame.image, timestamp=frame.t_ns * 1e-9)
-                except InputError as e:
-                    log.warning("frame %d skipped: %s", frame.index, e)
-                    continue
-                gt = source.gt(frame.index) if gt_writer is not None else None  # None: no pose for this frame
+            for index, res in _results(rec, source, stride, ahead, max_frames):
+                gt = source.gt(index) if gt_writer is not None else None  # None: no pose for this frame
                 with _whole_frame():
                     traj.write(res.T_world_cam, res.timestamp)
                     if gt is not None:
@@ -186,6 +187,8 @@ def run_stream(
                     progress.update(loops=lc.stats["accepted"])
                 else:
                     progress.update()
+                if max_frames is not None and traj.n >= max_frames:  # results written (stream() runs one ahead)
+                    break
     except KeyboardInterrupt as e:
         status = f"interrupted ({e or 'Ctrl-C'})"
     except AbotEdgeError as e:
@@ -228,6 +231,7 @@ def run_stream(
             "track_fallbacks": rec.stats["track_fallbacks"],
             "track_steps_shrunk": rec.stats["track_steps_shrunk"],  # the parallax check: a still camera
             "step_smooth_s": rec.step_filter.tau_s if rec.step_filter is not None else None,
+            "lookahead": ahead,  # frames fed through stream(): the next one encoded beside this one
             "frames": traj.n,  # written to the trajectory files (a frame interrupted mid-step is not)
             "skipped": rec.stats["skipped"],
             "source_stats": getattr(source, "stats", {}),
@@ -262,6 +266,22 @@ def run_stream(
         tmp.write_text(json.dumps(summary, indent=2) + "\n")
         tmp.replace(out / "summary.json")
     return summary
+
+
+def _results(rec, source, stride: int, ahead: bool, max_frames: int | None):
+    """(source frame index, FrameResult) for every ``stride``-th frame of
+    ``source``: through ``rec.stream`` with ``ahead`` (at most ``max_frames``
+    good ones read), else ``rec.step`` per frame; a bad frame is logged and
+    counted as skipped either way."""
+    kept = (f for n, f in enumerate(source) if n % stride == 0)
+    if ahead:
+        yield from rec.stream(((f.image, f.t_ns * 1e-9, f.index) for f in kept), limit=max_frames)
+        return
+    for frame in kept:
+        try:
+            yield frame.index, rec.step(frame.image, timestamp=frame.t_ns * 1e-9)
+        except InputError as e:
+            log.warning("frame %d skipped: %s", frame.index, e)
 
 
 def _eval_against_gt(out: Path) -> dict:
@@ -300,6 +320,8 @@ def _eval_against_gt(out: Path) -> dict:
     return report
 
 
+LOOKAHEAD = ("auto", "on", "off")
+
 RUN_OPTIONS = (
     "provider",
     "fallback_cpu",
@@ -325,6 +347,7 @@ RUN_OPTIONS = (
     "lc_model",
     "lc_budget_mb",
     "lc_keyframe_every",
+    "lookahead",
 )  # run's flags that are run_stream's keyword arguments
 
 
@@ -471,7 +494,14 @@ def add_commands(sub) -> None:
     )
     r.add_argument("--max-frames", type=int, default=None)
     r.add_argument("--stride", type=int, default=1)
-    r.add_argument("--threads", type=int, default=None)
+    r.add_argument("--threads", type=int, default=None, help="threads per ONNX session (default: 1 with lookahead)")
+    r.add_argument(
+        "--lookahead",
+        default="auto",
+        choices=LOOKAHEAD,
+        help="encode the next frame beside this one's decoder step (faster on 2+ cores; each result one frame "
+        "later); auto: on for files, folders and recordings, off for cameras and streams",
+    )
     r.add_argument("--voxel", type=float, default=0.05, help="map voxel size (the package's units: metres when metric)")
     r.add_argument(
         "--conf",

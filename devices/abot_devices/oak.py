@@ -81,6 +81,7 @@ class OakSource(FrameSource):
         self.device_id, self.size, self.fps = device_id, (width, height), fps
         self.queue_size, self.stall_timeout_s = queue_size, stall_timeout_s
         self.feed, self.feed_period_s = feed, feed_period_s
+        self.live = feed is None  # a camera: run steps frame by frame (no lookahead)
         self.pipeline = self.queue = None
         self.stats = {"frames": 0, "dropped": 0}
 

@@ -94,14 +94,24 @@ def run_bench(
     reference=None,
     torch_note: str | None = None,
     track_refine: str | None = None,
+    lookahead: bool = False,
 ) -> dict:
+    """``lookahead``: the timed pass feeds ``StreamingReconstructor.stream``
+    (the next frame encoded beside this one's decoder step) instead of
+    calling ``step`` per frame; its sessions then run one thread each unless
+    ``threads`` says otherwise. The torch baseline runs at ``threads``
+    (None: torch's own count) either way."""
     rec = StreamingReconstructor(
-        model_dir, provider=provider, pose_only=pose_only, threads=threads, track_refine=track_refine
+        model_dir,
+        provider=provider,
+        pose_only=pose_only,
+        threads=(threads or 1) if lookahead else threads,
+        track_refine=track_refine,
     )
     pkg = rec.package
     data = make_frames(frames + warmup, pkg.height, pkg.width)
-    for i in range(warmup):
-        rec.step(data[i])
+    for _ in rec.stream(data[:warmup]) if lookahead else (rec.step(x) for x in data[:warmup]):
+        pass
     rec.reset()
     rec.reset_latency()
     gc.collect()
@@ -113,8 +123,8 @@ def run_bench(
     mem, heap_mb, at = [], [], []
     base_rss = rss_mb()
     t = time.perf_counter()
-    for i in range(frames):
-        rec.step(data[warmup + i])
+    feed = rec.stream(data[warmup:]) if lookahead else (rec.step(x) for x in data[warmup:])
+    for i, _ in enumerate(feed):
         if (i + 1) % every == 0 or i == frames - 1:
             mem.append(round(rss_mb(), 2))
             at.append(i + 1)
@@ -132,6 +142,8 @@ def run_bench(
         "provider": provider,
         "pose_only": pose_only,
         "track_refine": track_refine,
+        "feed": "stream (lookahead)" if lookahead else "step",
+        "session_threads": rec.rc.threads,
         "frames": frames,
         "precision": pkg.precision,
         "resolution": [pkg.height, pkg.width],
@@ -173,6 +185,7 @@ def run_pipeline_bench(
     warmup: int = 32,
     out_dir=None,
     fps_in: float = 30.0,
+    lookahead: bool = False,
 ) -> dict:
     """``run``'s pipeline as a user runs it, source decoding excluded: the
     frames are made beforehand at the camera's size (640x480, fitted by the
@@ -182,7 +195,10 @@ def run_pipeline_bench(
     each stage (``ms_per_frame``: ``step`` split into its graphs and the
     tracks (the wait for the KLT thread and the solve: the tracking itself
     runs beside the graphs), ``map`` (handing the frame to the map's thread:
-    the insert runs beside the next step), ``writers``)."""
+    the insert runs beside the next step), ``writers``). ``lookahead``: the
+    frames go through ``StreamingReconstructor.stream`` (``step`` then is the
+    wait for each result), one thread per session unless ``threads`` says
+    otherwise."""
     import tempfile
     from pathlib import Path
 
@@ -190,7 +206,11 @@ def run_pipeline_bench(
     from abot_edge.writers import TrajectoryWriter
 
     rec = StreamingReconstructor(
-        model_dir, provider=provider, threads=threads, track_refine="direction", step_smooth_s="auto"
+        model_dir,
+        provider=provider,
+        threads=(threads or 1) if lookahead else threads,
+        track_refine="direction",
+        step_smooth_s="auto",
     )
     vmap = VoxelMap(conf_threshold=rec.package.map_conf)
     inserter = MapInserter(vmap)  # as run builds its map: beside the next frame's step
@@ -199,16 +219,22 @@ def run_pipeline_bench(
         root = Path(out_dir or tmp)
         root.mkdir(parents=True, exist_ok=True)
         traj = TrajectoryWriter(root / "trajectory_tum.txt", root / "trajectory_kitti.txt")
-        for i in range(warmup):
-            rec.step(data[i], timestamp=i / fps_in)
+
+        def feed(first: int, n: int):
+            items = ((data[first + i], i / fps_in) for i in range(n))
+            return (r for _, r in rec.stream(items)) if lookahead else (rec.step(*x) for x in items)
+
+        for _ in feed(0, warmup):
+            pass
         rec.reset()
         rec.reset_latency()
         ms = dict.fromkeys(PIPELINE_STAGES, 0.0)
         gc.collect()
         t0 = time.perf_counter()
-        for i in range(frames):
+        results = feed(warmup, frames)
+        for _ in range(frames):
             a = time.perf_counter()
-            res = rec.step(data[warmup + i], timestamp=i / fps_in)
+            res = next(results)
             b = time.perf_counter()
             if res.points_world is not None:
                 inserter.put(res.points_world, res.conf, res.image)
@@ -227,6 +253,8 @@ def run_pipeline_bench(
         "frames": frames,
         "camera_size": [480, 640],
         "pipeline": {"track_refine": "direction", "step_smooth_s": rec.step_filter.tau_s if rec.step_filter else None},
+        "feed": "stream (lookahead)" if lookahead else "step",
+        "session_threads": rec.rc.threads,
         "pipeline_fps": frames / elapsed,
         "ms_per_frame": {
             "total": 1e3 * elapsed / frames,

@@ -55,7 +55,7 @@ def verify_package(
     with torch.no_grad():
         for i in range(frames):
             r = rec.step(imgs[i])
-            x = torch.from_numpy(rec._image.copy())  # the exact model input the SDK built
+            x = torch.from_numpy(rec._images[r.index % 2].copy())  # the exact model input the SDK built (its slot)
             o, state = model.step(x, state)
             p_ref = o["points"][0].numpy()
             d = np.abs(r.points_cam - p_ref)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -21,6 +22,7 @@ from .pinhole import focal_from_points
 from .preprocess import fit_to, to_rgb_float
 from .runtime import RuntimeConfig, make_session
 from .se3 import PoseChain, make_T, so3_exp, svd_orthogonalize, transform_points
+from .source import Frame
 from .stepfilter import DEFAULT_TAU_S, StepLengthFilter
 from .tracks import TrackConfig, klt_tracks, refine_step, to_gray_u8
 
@@ -134,17 +136,22 @@ class _Bound:
     def __init__(self, path: Path, rc: RuntimeConfig):
         self.sess = make_session(path, rc)
         self.io = self.sess.io_binding()
+        self._ios = {0: self.io}  # more than one: the encoder's two token slots
         self.inputs = [i.name for i in self.sess.get_inputs()]
         self.outputs = [o.name for o in self.sess.get_outputs()]
         self.ms_total = 0.0
         self.calls = 0
 
-    def bind(self, inputs: dict, outputs: dict) -> None:
-        """Bind numpy arrays (host), DeviceBuffers, or (DeviceBuffer, slot) pairs by address."""
+    def bind(self, inputs: dict, outputs: dict, key: int = 0) -> None:
+        """Bind numpy arrays (host), DeviceBuffers, or (DeviceBuffer, slot) pairs
+        by address, into binding ``key`` (each key its own IOBinding)."""
+        io = self._ios.get(key)
+        if io is None:
+            io = self._ios[key] = self.sess.io_binding()
         for name, arr in inputs.items():
-            self.io.bind_input(name, *self._where(arr, name))
+            io.bind_input(name, *self._where(arr, name))
         for name, arr in outputs.items():
-            self.io.bind_output(name, *self._where(arr, name))
+            io.bind_output(name, *self._where(arr, name))
 
     def _where(self, arr, name: str):
         if isinstance(arr, tuple):  # (DeviceBuffer, slot index)
@@ -162,9 +169,9 @@ class _Bound:
         if not arr.flags.c_contiguous or arr.dtype != np.float32:
             raise RuntimeError(f"buffer {name!r} must be C-contiguous float32")
 
-    def run(self) -> float:
+    def run(self, key: int = 0) -> float:
         t = time.perf_counter()
-        self.sess.run_with_iobinding(self.io)
+        self.sess.run_with_iobinding(self._ios[key])
         ms = (time.perf_counter() - t) * 1e3
         self.ms_total += ms
         self.calls += 1
@@ -244,12 +251,14 @@ class StreamingReconstructor:
         self.provider_active = active
         d_in, d_out = g["decoder_step"].inputs, g["decoder_step"].outputs
         z = lambda shape: np.zeros(shape, np.float32)  # noqa: E731
-        self._image = z(g["encoder"].inputs["image"])
-        # early-fusion packages also take the previous frame (the frame itself after a reset)
+        # Two slots of encoder input and output: frame n uses slot n % 2, so
+        # stream() can encode frame n + 1 while frame n's decoder step reads
+        # its tokens. Early-fusion packages also take the previous frame (the
+        # other slot's image; the frame itself after a reset).
         self._stem_prev = "image_prev" in g["encoder"].inputs
-        self._image_prev = z(g["encoder"].inputs["image"])
+        self._images = [z(g["encoder"].inputs["image"]), z(g["encoder"].inputs["image"])]
         dev = (lambda shape: DeviceBuffer(shape, device_buffers)) if device_buffers else z  # noqa: E731
-        self._tokens = dev(g["encoder"].outputs["patch_tokens"])
+        self._tokens = [dev(g["encoder"].outputs["patch_tokens"]), dev(g["encoder"].outputs["patch_tokens"])]
         self.ring = KVRing(d_in["kv_cache"], device=device_buffers)
         self._hidden = [dev(d_out["hidden"]), dev(d_out["hidden"])]  # ping-pong: this frame, previous frame
         self._z = [z(d_out["z"]), z(d_out["z"])]
@@ -267,10 +276,11 @@ class StreamingReconstructor:
             # the length head's log-length residual (0 from a refiner without the head)
             self._ds = z(g["refiner"].outputs["ds"])
             self._length_head = bool(pkg.config.get("refiner_scale", False))
-        enc_in = {"image": self._image}
-        if self._stem_prev:
-            enc_in["image_prev"] = self._image_prev
-        self._enc.bind(enc_in, {"patch_tokens": self._tokens})
+        for slot in (0, 1):
+            enc_in = {"image": self._images[slot]}
+            if self._stem_prev:
+                enc_in["image_prev"] = self._images[1 - slot]
+            self._enc.bind(enc_in, {"patch_tokens": self._tokens[slot]}, key=slot)
         if self._dense is not None:
             self._dense_out = {"points": self._points, "conf": self._conf}
         self.chain = PoseChain()
@@ -283,6 +293,7 @@ class StreamingReconstructor:
             "track_steps_shrunk": 0,
         }
         self._track_prev: tuple[np.ndarray, np.ndarray, float] | None = None  # gray, depth, focal of frame n-1
+        self._gray_prev: np.ndarray | None = None  # the last admitted frame's track image
         # KLT of frame n-1 -> n runs on this thread while the graphs run (OpenCV
         # and onnxruntime release the GIL). On 2 cores the sessions keep both
         # threads: 36.9 fps for the whole pipeline against 34.1 with one
@@ -293,13 +304,18 @@ class StreamingReconstructor:
 
             self._track_pool = ThreadPoolExecutor(1, thread_name_prefix="abot-klt")
         self._track_ms, self._track_calls = 0.0, 0
-        self._last_ts: float | None = None
+        self._stream_pools = None  # stream()'s encoder and dense-head threads, made on first use
+        self._streaming = False
+        self._last_ts: float | None = None  # the last processed frame's (the step filter's interval)
+        self._admit_ts: float | None = None  # the last admitted frame's (the order check)
         self._last_size: tuple[int, int] | None = None
         self.index = 0
 
     # -------------------------------------------------------------- control
     def reset(self) -> None:
         """Start a new stream: empty cache, identity pose, frame index 0."""
+        if self._streaming:
+            raise InputError("reset() while stream() is running: close the stream first")
         self.ring.reset()
         for b in (*self._hidden, *self._z):
             b.fill_zero() if isinstance(b, DeviceBuffer) else b.fill(0)
@@ -310,15 +326,17 @@ class StreamingReconstructor:
         if self.step_filter is not None:
             self.step_filter.reset()
         self._track_prev = None
-        self._last_ts = None
+        self._gray_prev = None
+        self._last_ts = self._admit_ts = None
         self._last_size = None
         self.index = 0
 
     def close(self) -> None:
         self._enc = self._dec = self._dense = self._ref = None
-        if self._track_pool is not None:
-            self._track_pool.shutdown(wait=True)
-            self._track_pool = None
+        for pool in (self._track_pool, *(self._stream_pools or ())):
+            if pool is not None:
+                pool.shutdown(wait=True)
+        self._track_pool = self._stream_pools = None
 
     def __enter__(self) -> StreamingReconstructor:
         return self
@@ -371,13 +389,137 @@ class StreamingReconstructor:
         ``dense`` overrides the ``dense_every`` schedule for this frame."""
         if self._enc is None:
             raise InputError("step() after close()")
+        if self._streaming:
+            raise InputError("step() while stream() is running: one frame feed at a time")
+        frame, gray = self._admit(image, timestamp)
+        slot = self.index % 2
+        klt = self._submit_tracks(gray)
+        lat = {"encoder": self._encode(frame, slot, first=self.index == 0)}
+        cur, T_prev_cur, dw, ds = self._decode(slot, lat)
+        res, want = self._pose(T_prev_cur, dw, ds, slot, gray, klt, frame, timestamp, lat, dense)
+        if self._dense is not None and (want or self.track_cfg is not None):
+            self._dense_outputs(res, cur, gray, want)
+        return res
+
+    def stream(self, frames: Iterable, limit: int | None = None) -> Iterator[tuple[object, FrameResult]]:
+        """Process a feed of frames with one frame of lookahead: frame n + 1
+        is read, fitted and encoded (and its tracks started) on a worker
+        thread while frame n's decoder step runs, and frame n's dense head
+        runs on another beside frame n + 1's decoder step. On 2 cores that
+        keeps both busy with one thread per session (``threads=1``; figures
+        in ``docs/evaluation.md``). The results are those of ``step``, in
+        order; each comes out once the next frame's decoder step has run
+        (one frame later than ``step`` would give it), so use it where the
+        frames are already there (files, recordings) or where the camera is
+        faster than the model.
+
+        ``frames``: images, ``(image, timestamp)`` or ``(image, timestamp,
+        tag)`` tuples, or source ``Frame``s (tag: its ``index``); yields
+        ``(tag, FrameResult)`` (tag: the item's position in the feed unless
+        given). A bad frame is logged and counted (``stats["skipped"]``) and
+        the feed goes on; ``limit``: stop reading after that many good frames.
+        An error from the feed itself comes out after the frames before it. A
+        consumer that stops early: the frame read ahead is dropped (as if it
+        had not come), the frame processed but not yet handed over is in the
+        chain. ``step``, ``reset`` and a second ``stream`` raise until this
+        one is exhausted or closed."""
+        if self._enc is None:
+            raise InputError("stream() after close()")
+        if self._streaming:
+            raise InputError("stream() while another stream() is running")
+        from concurrent.futures import ThreadPoolExecutor
+
+        if self._stream_pools is None:
+            self._stream_pools = (
+                ThreadPoolExecutor(1, thread_name_prefix="abot-enc"),
+                ThreadPoolExecutor(1, thread_name_prefix="abot-dense"),
+            )
+        enc_pool, dense_pool = self._stream_pools
+        feed = iter(frames)
+        pos = [0, self.index]  # items read, frames admitted (the encoder's slot)
+        stop = None if limit is None else self.index + limit
+
+        def encode_next():  # on the encoder thread: the next admitted frame, encoded; None at the end
+            if stop is not None and pos[1] >= stop:
+                return None
+            for item in feed:
+                pos[0] += 1
+                image, ts, tag = _unpack_item(item, pos[0] - 1)
+                try:
+                    frame, gray = self._admit(image, ts)
+                except InputError as e:
+                    log.warning("frame %s skipped: %s", tag, e)
+                    continue
+                slot, first = pos[1] % 2, pos[1] == 0
+                pos[1] += 1
+                klt = self._submit_tracks(gray)
+                return tag, ts, frame, gray, slot, klt, self._encode(frame, slot, first)
+            return None
+
+        self._streaming = True
+        last = (self._gray_prev, self._admit_ts)  # the last processed frame's track image and timestamp
+        nxt = enc_pool.submit(encode_next)
+        pending = None  # (tag, result, dense-head future) of the frame before
+        try:
+            while True:
+                try:
+                    item = nxt.result()
+                except BaseException:
+                    nxt = None
+                    if pending is not None:  # the frames before the feed's error come out first
+                        done, pending = pending, None
+                        if done[2] is not None:
+                            done[2].result()
+                        yield done[0], done[1]
+                    raise
+                if item is None:
+                    break
+                tag, ts, frame, gray, slot, klt, enc_ms = item
+                last = (gray, ts if ts is not None else last[1])
+                nxt = enc_pool.submit(encode_next)
+                lat = {"encoder": enc_ms}
+                cur, T_prev_cur, dw, ds = self._decode(slot, lat)
+                done = None
+                if pending is not None:  # the previous frame's depth: this frame's tracks lift with it
+                    done, pending = pending, None
+                    if done[2] is not None:
+                        done[2].result()
+                res, want = self._pose(T_prev_cur, dw, ds, slot, gray, klt, frame, ts, lat, None)
+                job = None
+                if self._dense is not None and (want or self.track_cfg is not None):
+                    job = dense_pool.submit(self._dense_outputs, res, cur, gray, want)
+                pending = (tag, res, job)
+                if done is not None:
+                    yield done[0], done[1]
+            if pending is not None:
+                done, pending = pending, None
+                if done[2] is not None:
+                    done[2].result()
+                yield done[0], done[1]
+        finally:
+            # what is in flight finishes (a graph run cannot be cancelled) before the state is free
+            ahead = None
+            for f in (nxt, pending[2] if pending is not None else None):
+                if f is not None:
+                    try:
+                        r = f.result()
+                    except BaseException:  # noqa: BLE001 - the error that ended the stream is raised
+                        r = None
+                    ahead = r if f is nxt else ahead
+            if ahead is not None:  # a frame read ahead and never processed: as if it had not come
+                self._gray_prev, self._admit_ts = last
+            self._streaming = False
+
+    def _admit(self, image, timestamp: float | None) -> tuple[np.ndarray, np.ndarray | None]:
+        """Check a frame's timestamp and prepare it (``_prepare``); a bad one
+        raises ``InputError`` and is counted as skipped, the stream untouched."""
         if timestamp is not None:
             if not np.isfinite(timestamp):
                 self.stats["skipped"] += 1
                 raise InputError(f"{timestamp=} is not finite")
-            if self._last_ts is not None and timestamp <= self._last_ts:
+            if self._admit_ts is not None and timestamp <= self._admit_ts:
                 self.stats["skipped"] += 1
-                raise InputError(f"{timestamp=} is not after the previous frame's {self._last_ts}; frame dropped")
+                raise InputError(f"{timestamp=} is not after the previous frame's {self._admit_ts}; frame dropped")
         try:
             frame, gray = self._prepare(image)
         except InputError:
@@ -387,26 +529,38 @@ class StreamingReconstructor:
         if self._last_size is not None and size != self._last_size:
             self.stats["size_changes"] += 1
         self._last_size = size
-        if self._stem_prev:
-            if self.index == 0:
-                self._image_prev[0] = frame.transpose(2, 0, 1)
-            else:
-                self._image_prev[:] = self._image
-        self._image[0] = frame.transpose(2, 0, 1)
-        klt = None
-        if gray is not None and self._track_prev is not None:  # None on the first frame and after a reset
-            k = gray.shape[0] // self.H
-            klt = self._track_pool.submit(klt_tracks, self._track_prev[0], gray, self.track_cfg, k)
-        lat = {"encoder": self._enc.run()}
+        self._admit_ts = timestamp if timestamp is not None else self._admit_ts
+        return frame, gray
 
+    def _submit_tracks(self, gray):
+        """Start the KLT tracks from the previous admitted frame to this one
+        on the tracks' thread (None on the first frame and after a reset)."""
+        klt = None
+        if gray is not None and self._gray_prev is not None:
+            k = gray.shape[0] // self.H
+            klt = self._track_pool.submit(klt_tracks, self._gray_prev, gray, self.track_cfg, k)
+        self._gray_prev = gray
+        return klt
+
+    def _encode(self, frame: np.ndarray, slot: int, first: bool) -> float:
+        """The encoder on ``frame`` into token slot ``slot``; -> its ms."""
+        self._images[slot][0] = frame.transpose(2, 0, 1)
+        if self._stem_prev and first:
+            self._images[1 - slot][:] = self._images[slot]
+        return self._enc.run(key=slot)
+
+    def _decode(self, slot: int, lat: dict):
+        """The decoder step on token slot ``slot`` against the ring, and the
+        relative pose from it (None on the first frame after a reset)."""
         n = self.index
         cur, prev = self._hidden[n % 2], self._hidden[(n - 1) % 2]
         z_cur, z_prev = self._z[n % 2], self._z[(n - 1) % 2]
-        slot = self.ring.begin()
+        ring = self.ring
+        i = ring.begin()
         self._dec.bind(
-            {"patch_tokens": self._tokens, "kv_cache": self.ring.buf, "kv_valid": self.ring.valid, "z_prev": z_prev},
+            {"patch_tokens": self._tokens[slot], "kv_cache": ring.buf, "kv_valid": ring.valid, "z_prev": z_prev},
             {
-                "kv_new": (self.ring.buf, slot) if isinstance(self.ring.buf, DeviceBuffer) else self.ring.buf[slot],
+                "kv_new": (ring.buf, i) if isinstance(ring.buf, DeviceBuffer) else ring.buf[i],
                 "hidden": cur,
                 "z": z_cur,
                 "q": self._q,
@@ -416,10 +570,16 @@ class StreamingReconstructor:
         )
         lat["decoder_step"] = self._dec.run()
         self.ring.commit()
-
         T_prev_cur = dw = ds = None
         if n > 0:
             T_prev_cur, dw, ds = self._relative_pose(prev, cur, lat)
+        return cur, T_prev_cur, dw, ds
+
+    def _pose(self, T_prev_cur, dw, ds, slot, gray, klt, frame, timestamp, lat, dense) -> tuple[FrameResult, bool]:
+        """The step's tracks and filter, the chain, this frame's result (its
+        dense outputs still to come) and whether they are wanted; the stream
+        moves on by one frame."""
+        n = self.index
         track_info = None
         if self.track_cfg is not None:
             T_prev_cur, track_info = self._with_tracks(T_prev_cur, gray, klt, lat)
@@ -427,7 +587,6 @@ class StreamingReconstructor:
         if self.step_filter is not None and T_prev_cur is not None:
             T_prev_cur, step_raw = self._filter_step(T_prev_cur, track_info, timestamp)
         T_world_cam = self.chain.T_world_cur.copy() if T_prev_cur is None else self.chain.push(T_prev_cur)
-
         res = FrameResult(
             index=n,
             timestamp=timestamp,
@@ -440,17 +599,16 @@ class StreamingReconstructor:
             latency_ms=lat,
         )
         if self.descriptors:
-            tok = self._tokens.numpy() if isinstance(self._tokens, DeviceBuffer) else self._tokens
+            tok = self._tokens[slot]
+            tok = tok.numpy() if isinstance(tok, DeviceBuffer) else tok
             res.descriptor = tok[0].mean(0)
         want = not self.pose_only and (n % self.dense_every == 0 if dense is None else dense)
-        if self._dense is not None and (want or self.track_cfg is not None):
-            self._dense_outputs(res, cur, gray, want)
         if self.keep_image:
             res.image = frame
         self._last_ts = timestamp if timestamp is not None else self._last_ts
         self.index += 1
         self.stats["frames"] += 1
-        return res
+        return res, want
 
     def _dense_outputs(self, res: FrameResult, cur, gray, want: bool) -> None:
         """The dense head on this frame's hidden tokens: the point map and
@@ -530,3 +688,17 @@ class StreamingReconstructor:
             T = T.copy()
             T[:3, 3] *= smooth * shrink / length
         return T, length
+
+
+def _unpack_item(item, position: int) -> tuple[object, float | None, object]:
+    """A ``stream()`` feed item -> (image, timestamp or None, tag)."""
+    if isinstance(item, Frame):
+        return item.image, item.t_ns * 1e-9, item.index
+    if isinstance(item, tuple):
+        if len(item) == 2:
+            return item[0], item[1], position
+        if len(item) == 3:
+            return item
+        n = len(item)
+        raise InputError(f"a stream() item is an image, (image, timestamp) or (image, timestamp, tag), not {n} values")
+    return item, None, position

@@ -82,6 +82,13 @@ def test_run_on_video_writes_all_outputs(tiny_package, video, tmp_path, capsys):
     np.testing.assert_allclose(ts[1] - ts[0], 1 / 15, atol=1e-3)  # container timestamps
     assert len(np.loadtxt(out / "trajectory_kitti.txt")) == 20
     assert len(list((out / "frames").glob("*.npz"))) == 20
+    # a file: the frames go through the lookahead feed; frame by frame, the same trajectory
+    assert s["lookahead"] is True
+    seq = tmp_path / "seq"
+    argv = ["run", str(video), "--model", str(tiny_package), "--out", str(seq), "--max-frames", "20"]
+    assert main([*argv, "--lookahead", "off", "--track-refine", "direction"]) == 0
+    assert json.loads((seq / "summary.json").read_text())["lookahead"] is False
+    np.testing.assert_array_equal(read_tum(seq / "trajectory_tum.txt")[1], T)
     assert (out / "map.ply").read_bytes().startswith(b"ply\n")
     assert 0 < s["map_confident_fraction"] <= 1 and "warning" not in s
     assert s["map_conf"] == 0.1  # the tiny package says nothing: DEFAULT_MAP_CONF

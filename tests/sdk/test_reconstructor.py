@@ -61,7 +61,7 @@ def test_refiner_off_descriptor_and_dense_override(tiny_package, frames):
     ):
         for k, f in enumerate(frames[:6]):
             a, b = on.step(f), off.step(f, dense=k == 4)
-            assert a.descriptor.shape == (on._tokens.shape[-1],) and np.isfinite(a.descriptor).all()
+            assert a.descriptor.shape == (on._tokens[0].shape[-1],) and np.isfinite(a.descriptor).all()
             assert b.descriptor is None and b.dw is None and (b.points_cam is not None) == (k == 4)  # the override wins
             if k:
                 # same decoder output; the refiner's residual is the whole difference
@@ -111,10 +111,10 @@ def test_timestamps_backwards_are_dropped(rec, frames):
 def test_odd_sizes_gray_bgr_and_size_change_mid_stream(tiny_package, frames):
     with StreamingReconstructor(tiny_package, color="bgr") as r:
         r.step(frames[0][..., ::-1])
-        x_bgr = r._image.copy()
+        x_bgr = r._images[0].copy()
     with StreamingReconstructor(tiny_package) as r:
         r.step(frames[0])
-        np.testing.assert_allclose(r._image, x_bgr, atol=1e-6)
+        np.testing.assert_allclose(r._images[0], x_bgr, atol=1e-6)
         r.step(frames[1][:97, :131])  # odd size: resize + pad
         r.step(frames[2][..., 0])  # grayscale HxW
         r.step(np.ascontiguousarray(frames[3][:, :, :1]))  # HxWx1
@@ -172,3 +172,91 @@ def test_device_buffer_path_equals_host_path(tiny_package, frames):
         assert dev.ring.buf.ptr == ptr
         dev.reset()
         assert not dev.ring.buf.numpy().any()
+
+
+def _step_all(rec, items):
+    """What step() gives on a feed of (image, timestamp) items, skipping bad ones as run does."""
+    out = []
+    for k, (img, ts) in enumerate(items):
+        try:
+            out.append((k, rec.step(img, timestamp=ts)))
+        except InputError:
+            pass
+    return out
+
+
+def _same(a, b):
+    assert [t for t, _ in a] == [t for t, _ in b]
+    for (_, x), (_, y) in zip(a, b, strict=True):
+        assert x.index == y.index and x.timestamp == y.timestamp
+        np.testing.assert_array_equal(x.T_world_cam, y.T_world_cam)
+        for k in ("points_cam", "conf", "descriptor", "dw"):
+            u, v = getattr(x, k), getattr(y, k)
+            assert (u is None) == (v is None), k
+            if u is not None:
+                np.testing.assert_array_equal(u, v)
+
+
+def test_stream_gives_the_results_of_step_in_order_and_skips_bad_frames(tiny_package, frames):
+    """The lookahead feed (the next frame encoded beside this one's decoder
+    step, the dense head beside the next decoder step) returns exactly what
+    step() does, frame for frame: poses, points on the dense_every schedule,
+    descriptors; a frame with a backwards timestamp and an unreadable one are
+    skipped and counted; the stream goes on with step() after it."""
+    items = [(frames[k], 0.1 * k) for k in range(9)]
+    items[3] = (frames[3], 0.05)  # before frame 2's timestamp
+    items[6] = (np.zeros((4,), np.uint8), 0.6)  # not an image
+    opts = dict(descriptors=True, dense_every=2)
+    with (
+        StreamingReconstructor(tiny_package, **opts) as a,
+        StreamingReconstructor(tiny_package, threads=1, **opts) as b,
+    ):
+        want = _step_all(a, items)
+        got = list(b.stream(items))
+        _same(want, got)
+        assert [t for t, _ in got] == [0, 1, 2, 4, 5, 7, 8]
+        assert b.stats["skipped"] == a.stats["skipped"] == 2 and b.index == a.index == 7
+        assert sum(r.points_cam is not None for _, r in got) == 4  # frames 0, 2, 4, 6 of the stream
+        # the state after the feed is the state after the same steps
+        _same([(0, a.step(frames[9], timestamp=1.0))], [(0, b.step(frames[9], timestamp=1.0))])
+        # tags and Frames: each item can say what it is
+        from abot_edge.source import Frame
+
+        feed = [Frame(frames[10], 2_000_000_000, 42), (frames[11], 2.1, "x")]
+        assert [t for t, _ in b.stream(feed)] == [42, "x"]
+        assert [t for t, _ in b.stream(((frames[k], 3 + 0.1 * k) for k in range(9)), limit=3)] == [0, 1, 2]
+        assert b.index == 12
+        with pytest.raises(InputError, match="not 4 values"):
+            list(b.stream([(frames[12], 2.2, 1, 2)]))
+
+
+def test_stream_hands_over_what_is_done_on_a_feed_error_or_an_early_stop(tiny_package, frames):
+    """A feed that dies: every frame before it comes out, then its error; a
+    consumer that stops early: the frame read ahead is dropped and the stream
+    is that of the frames processed (step() goes on as after them)."""
+    from abot_edge import SourceError
+
+    def dying():
+        for k in range(4):
+            yield frames[k], 0.1 * k
+        raise SourceError("camera unplugged")
+
+    with StreamingReconstructor(tiny_package, threads=1) as rec:
+        got = []
+        with pytest.raises(SourceError, match="unplugged"):
+            for tag, _ in rec.stream(dying()):
+                got.append(tag)
+        assert got == [0, 1, 2, 3] and rec.index == 4
+        with pytest.raises(InputError, match="while stream"):
+            gen = rec.stream((frames[k], 1 + 0.1 * k) for k in range(8))
+            next(gen)
+            rec.step(frames[0])
+        gen.close()
+        rec.reset()
+        for tag, _ in rec.stream((frames[k], 0.1 * k) for k in range(10)):
+            if tag == 1:
+                break  # frame 2 is processed (its result not yet out), frame 3 was read ahead
+        assert rec.index == 3
+        with StreamingReconstructor(tiny_package) as seq:
+            want = _step_all(seq, [(frames[0], 0.0), (frames[1], 0.1), (frames[2], 0.2), (frames[5], 0.25)])
+        _same(want[-1:], [(3, rec.step(frames[5], timestamp=0.25))])  # 0.25: after frame 2, not frame 3

@@ -200,3 +200,31 @@ def test_tracks_at_the_cameras_resolution_follow_the_same_frames_and_survive_a_s
         assert r.tracks["used"] == 0 and rec.stats["track_fallbacks"] == fallbacks + 1
         assert rec._track_prev[0].shape == (126, 224)  # 224x126 is the input's own size
         assert rec.step(small[1]).tracks["used"] > 50
+
+
+def test_stream_with_tracks_and_the_step_filter_is_step_and_an_early_stop_keeps_the_track_pair():
+    """run's pipeline (tracks beside the graphs, the step filter) through the
+    lookahead feed gives step()'s poses to the bit; after a consumer stops
+    early, the next step() tracks from the last frame processed, not from
+    the frame that was read ahead. The shipped package, 6 frames."""
+    cam = SimCamera("room", "handheld", n_frames=7, width=448, height=252, seed=29)
+    imgs, ts = [f.image for f in cam], [float(t) for t in cam.times]
+    opts = dict(track_refine="direction", step_smooth_s=1.0)
+    with StreamingReconstructor(DEFAULT, **opts) as a, StreamingReconstructor(DEFAULT, threads=1, **opts) as b:
+        want = [a.step(im, timestamp=t) for im, t in zip(imgs[:5], ts[:5], strict=True)]
+        got = [r for _, r in b.stream(zip(imgs[:5], ts[:5], strict=True))]
+        assert [r.tracks and r.tracks["used"] for r in got] == [r.tracks and r.tracks["used"] for r in want]
+        assert sum(bool(r.tracks and r.tracks["used"]) for r in got) >= 3
+        for x, y in zip(want, got, strict=True):
+            np.testing.assert_array_equal(x.T_world_cam, y.T_world_cam)
+            assert x.step_length_raw == y.step_length_raw
+        b.reset()
+        for k, _ in b.stream(zip(imgs[:6], ts[:6], strict=True)):
+            if k == 1:
+                break  # frames 0-2 processed, frame 3 read ahead
+        a.reset()
+        for im, t in zip(imgs[:3], ts[:3], strict=True):
+            a.step(im, timestamp=t)
+        x, y = a.step(imgs[6], timestamp=ts[6]), b.step(imgs[6], timestamp=ts[6])
+        assert x.tracks["used"] > 0 and x.tracks["used"] == y.tracks["used"]
+        np.testing.assert_array_equal(x.T_world_cam, y.T_world_cam)
