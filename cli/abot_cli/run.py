@@ -85,8 +85,8 @@ def run_stream(
     seconds (0: off; None: the package's own); ``conf``: the map threshold
     (None: the package's ``map_conf``); ``lookahead``: "on" feeds the
     frames through ``StreamingReconstructor.stream`` (the next frame encoded
-    beside this one's decoder step; one thread per session unless
-    ``threads``), "off" steps frame by frame, "auto" is "on" for recorded
+    beside this one's decoder step; ``reconstructor.lookahead_threads``
+    unless ``threads``), "off" steps frame by frame, "auto" is "on" for recorded
     sources and "off" for live ones (a camera's next frame is not there yet:
     lookahead would hold each pose back by a frame); the rest as
     ``abot-edge run --help``."""
@@ -95,7 +95,7 @@ def run_stream(
     from abot_devices import open_source
     from abot_edge.mapping import MapInserter, VoxelMap
     from abot_edge.package import load_package
-    from abot_edge.reconstructor import StreamingReconstructor
+    from abot_edge.reconstructor import StreamingReconstructor, lookahead_threads
     from abot_edge.writers import TrajectoryWriter, write_frame_npz, write_ply
 
     if lookahead not in LOOKAHEAD:
@@ -111,7 +111,7 @@ def run_stream(
         pose_only=pose_only,
         dense_every=dense_every,
         fallback_to_cpu=fallback_cpu,
-        threads=(threads or 1) if ahead else threads,
+        threads=(threads or lookahead_threads(pose_only, track_mode(track_refine, track_scale))) if ahead else threads,
         keep_image=loop_closure or not pose_only,
         descriptors=loop_closure,
         track_refine=track_mode(track_refine, track_scale),
@@ -494,7 +494,9 @@ def add_commands(sub) -> None:
     )
     r.add_argument("--max-frames", type=int, default=None)
     r.add_argument("--stride", type=int, default=1)
-    r.add_argument("--threads", type=int, default=None, help="threads per ONNX session (default: 1 with lookahead)")
+    r.add_argument(
+        "--threads", type=int, default=None, help="threads per ONNX session (default: 1 with lookahead, dense)"
+    )
     r.add_argument(
         "--lookahead",
         default="auto",

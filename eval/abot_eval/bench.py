@@ -16,7 +16,7 @@ import os
 import time
 
 import numpy as np
-from abot_edge.reconstructor import StreamingReconstructor
+from abot_edge.reconstructor import StreamingReconstructor, lookahead_threads
 
 
 def rss_mb() -> float:
@@ -98,14 +98,14 @@ def run_bench(
 ) -> dict:
     """``lookahead``: the timed pass feeds ``StreamingReconstructor.stream``
     (the next frame encoded beside this one's decoder step) instead of
-    calling ``step`` per frame; its sessions then run one thread each unless
+    calling ``step`` per frame, at ``reconstructor.lookahead_threads`` unless
     ``threads`` says otherwise. The torch baseline runs at ``threads``
     (None: torch's own count) either way."""
     rec = StreamingReconstructor(
         model_dir,
         provider=provider,
         pose_only=pose_only,
-        threads=(threads or 1) if lookahead else threads,
+        threads=(threads or lookahead_threads(pose_only, track_refine)) if lookahead else threads,
         track_refine=track_refine,
     )
     pkg = rec.package

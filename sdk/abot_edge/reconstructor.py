@@ -702,3 +702,12 @@ def _unpack_item(item, position: int) -> tuple[object, float | None, object]:
         n = len(item)
         raise InputError(f"a stream() item is an image, (image, timestamp) or (image, timestamp, tag), not {n} values")
     return item, None, position
+
+
+def lookahead_threads(pose_only: bool, track_refine) -> int | None:
+    """Threads per session for ``stream()`` when the caller does not say: one
+    where the dense head runs every frame (the encoder and the dense head on
+    one core, the decoder step on the other), the default where it does not
+    (pose-only without tracks: the decoder step is the longest part and
+    takes both). Measured in docs/evaluation.md's speed section."""
+    return 1 if (not pose_only or track_refine is not None) else None
