@@ -225,7 +225,7 @@ def test_stream_gives_the_results_of_step_in_order_and_skips_bad_frames(tiny_pac
         feed = [Frame(frames[10], 2_000_000_000, 42), (frames[11], 2.1, "x")]
         assert [t for t, _ in b.stream(feed)] == [42, "x"]
         assert [t for t, _ in b.stream(((frames[k], 3 + 0.1 * k) for k in range(9)), limit=3)] == [0, 1, 2]
-        assert b.index == 12
+        assert b.index == 13  # 8 before the two fed Frames, then 3
         with pytest.raises(InputError, match="not 4 values"):
             list(b.stream([(frames[12], 2.2, 1, 2)]))
 
