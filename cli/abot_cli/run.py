@@ -37,13 +37,23 @@ def _whole_frame():
     """Hold Ctrl-C / SIGTERM while one frame's trajectory lines are written:
     the signal is delivered right after, so no file ends on half a frame and
     the summary's count matches the files (a SIGTERM between the TUM line and
-    the count once made them differ by one)."""
-    sigs = {signal.SIGINT, signal.SIGTERM}
-    old = signal.pthread_sigmask(signal.SIG_BLOCK, sigs)
+    the count once made them differ by one). Held in Python, not with a
+    thread's signal mask: with the SDK's worker threads running, the kernel
+    hands a signal the main thread masks to one of them, and Python still
+    runs its handler in the main thread, mid-write."""
+    held = []
+    old = {s: signal.signal(s, lambda signum, _frame: held.append(signum)) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+        for s, h in old.items():
+            signal.signal(s, h)
+        if held:  # delivered now, by the handler that was there
+            h = old[held[0]]
+            if callable(h):
+                h(held[0], None)
+            else:
+                signal.raise_signal(held[0])
 
 
 def run_stream(
@@ -105,16 +115,17 @@ def run_stream(
     load_package(model, verify_checksums=False)  # a bad package is the first error, before the source's
     source = open_source(spec, layout=layout, topic=topic)
     ahead = lookahead == "on" or (lookahead == "auto" and not getattr(source, "live", False))
+    tracks = track_mode(track_refine, track_scale)
     rec = StreamingReconstructor(
         model,
         provider=provider,
         pose_only=pose_only,
         dense_every=dense_every,
         fallback_to_cpu=fallback_cpu,
-        threads=(threads or lookahead_threads(pose_only, track_mode(track_refine, track_scale))) if ahead else threads,
+        threads=lookahead_threads(pose_only, tracks, threads) if ahead else threads,
         keep_image=loop_closure or not pose_only,
         descriptors=loop_closure,
-        track_refine=track_mode(track_refine, track_scale),
+        track_refine=tracks,
         step_smooth_s=step_smooth_setting(step_smooth, default="auto"),
     )
     lc = None

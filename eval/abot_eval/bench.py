@@ -105,7 +105,7 @@ def run_bench(
         model_dir,
         provider=provider,
         pose_only=pose_only,
-        threads=(threads or lookahead_threads(pose_only, track_refine)) if lookahead else threads,
+        threads=lookahead_threads(pose_only, track_refine, threads) if lookahead else threads,
         track_refine=track_refine,
     )
     pkg = rec.package
@@ -197,8 +197,8 @@ def run_pipeline_bench(
     runs beside the graphs), ``map`` (handing the frame to the map's thread:
     the insert runs beside the next step), ``writers``). ``lookahead``: the
     frames go through ``StreamingReconstructor.stream`` (``step`` then is the
-    wait for each result), one thread per session unless ``threads`` says
-    otherwise."""
+    wait for each result), at ``reconstructor.lookahead_threads`` unless
+    ``threads`` says otherwise."""
     import tempfile
     from pathlib import Path
 
@@ -208,7 +208,7 @@ def run_pipeline_bench(
     rec = StreamingReconstructor(
         model_dir,
         provider=provider,
-        threads=(threads or 1) if lookahead else threads,
+        threads=lookahead_threads(False, "direction", threads) if lookahead else threads,
         track_refine="direction",
         step_smooth_s="auto",
     )

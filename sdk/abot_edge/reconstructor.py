@@ -464,13 +464,11 @@ class StreamingReconstructor:
             while True:
                 try:
                     item = nxt.result()
-                except BaseException:
+                except Exception:  # the feed's own error (Ctrl-C in this thread goes to the finally)
                     nxt = None
                     if pending is not None:  # the frames before the feed's error come out first
                         done, pending = pending, None
-                        if done[2] is not None:
-                            done[2].result()
-                        yield done[0], done[1]
+                        yield _settled(done)
                     raise
                 if item is None:
                     break
@@ -481,34 +479,26 @@ class StreamingReconstructor:
                 cur, T_prev_cur, dw, ds = self._decode(slot, lat)
                 done = None
                 if pending is not None:  # the previous frame's depth: this frame's tracks lift with it
-                    done, pending = pending, None
-                    if done[2] is not None:
-                        done[2].result()
+                    done, pending = _settled(pending), None
                 res, want = self._pose(T_prev_cur, dw, ds, slot, gray, klt, frame, ts, lat, None)
                 job = None
                 if self._dense is not None and (want or self.track_cfg is not None):
                     job = dense_pool.submit(self._dense_outputs, res, cur, gray, want)
                 pending = (tag, res, job)
                 if done is not None:
-                    yield done[0], done[1]
+                    yield done
             if pending is not None:
                 done, pending = pending, None
-                if done[2] is not None:
-                    done[2].result()
-                yield done[0], done[1]
+                yield _settled(done)
         finally:
             # what is in flight finishes (a graph run cannot be cancelled) before the state is free
-            ahead = None
-            for f in (nxt, pending[2] if pending is not None else None):
-                if f is not None:
-                    try:
-                        r = f.result()
-                    except BaseException:  # noqa: BLE001 - the error that ended the stream is raised
-                        r = None
-                    ahead = r if f is nxt else ahead
-            if ahead is not None:  # a frame read ahead and never processed: as if it had not come
-                self._gray_prev, self._admit_ts = last
-            self._streaming = False
+            try:
+                read_ahead = _quiet_result(nxt)
+                _quiet_result(pending[2] if pending is not None else None)
+                if read_ahead is not None:  # a frame read ahead and never processed: as if it had not come
+                    self._gray_prev, self._admit_ts = last
+            finally:
+                self._streaming = False
 
     def _admit(self, image, timestamp: float | None) -> tuple[np.ndarray, np.ndarray | None]:
         """Check a frame's timestamp and prepare it (``_prepare``); a bad one
@@ -690,6 +680,26 @@ class StreamingReconstructor:
         return T, length
 
 
+def _settled(pending: tuple) -> tuple[object, FrameResult]:
+    """A ``stream()`` frame's (tag, result) once its dense head has run."""
+    tag, res, job = pending
+    if job is not None:
+        job.result()
+    return tag, res
+
+
+def _quiet_result(future):
+    """A future's result, None for no future or one that failed (the error
+    that ended the stream is the one raised; a Ctrl-C while waiting is not
+    swallowed)."""
+    if future is None:
+        return None
+    try:
+        return future.result()
+    except Exception:  # noqa: BLE001
+        return None
+
+
 def _unpack_item(item, position: int) -> tuple[object, float | None, object]:
     """A ``stream()`` feed item -> (image, timestamp or None, tag)."""
     if isinstance(item, Frame):
@@ -704,10 +714,12 @@ def _unpack_item(item, position: int) -> tuple[object, float | None, object]:
     return item, None, position
 
 
-def lookahead_threads(pose_only: bool, track_refine) -> int | None:
-    """Threads per session for ``stream()`` when the caller does not say: one
-    where the dense head runs every frame (the encoder and the dense head on
-    one core, the decoder step on the other), the default where it does not
-    (pose-only without tracks: the decoder step is the longest part and
+def lookahead_threads(pose_only: bool, track_refine, threads: int | None = None) -> int | None:
+    """Threads per session for ``stream()``: ``threads`` when the caller
+    says; else one where the dense head runs (the encoder and the dense head
+    on one core, the decoder step on the other), the default where it does
+    not (pose-only without tracks: the decoder step is the longest part and
     takes both). Measured in docs/evaluation.md's speed section."""
+    if threads:
+        return threads
     return 1 if (not pose_only or track_refine is not None) else None
