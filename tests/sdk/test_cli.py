@@ -322,3 +322,32 @@ def test_heldout_cli_takes_sequences_and_a_seed_base(tiny_package, tmp_path, cap
     assert res["camera"] == [124, 38, 81.0]
     assert main([*argv, "--camera", "wide"]) == 2
     assert "WIDTHxHEIGHT@HFOV_DEG" in capsys.readouterr().err
+
+
+def test_a_frames_writes_finish_before_a_signal_even_with_worker_threads():
+    """``run``'s frame writes hold SIGTERM until the frame is whole, also
+    when worker threads are alive (the SDK's encoder, dense-head and KLT
+    threads): a thread's signal mask would hand the signal to one of them,
+    and Python would still run its handler in the main thread, mid-write."""
+    import threading
+
+    from abot_cli.common import _sigterm_to_interrupt
+    from abot_cli.run import _whole_frame
+
+    before = signal.getsignal(signal.SIGTERM)
+    stop = threading.Event()
+    worker = threading.Thread(target=stop.wait, daemon=True)
+    worker.start()
+    try:
+        _sigterm_to_interrupt()
+        written = []
+        with pytest.raises(KeyboardInterrupt, match="signal 15"):
+            with _whole_frame():
+                os.kill(os.getpid(), signal.SIGTERM)
+                for line in range(3):
+                    time.sleep(0.02)  # the handler would run here if it were not held
+                    written.append(line)
+        assert written == [0, 1, 2]
+    finally:
+        stop.set()
+        signal.signal(signal.SIGTERM, before)
