@@ -320,8 +320,9 @@ def add_commands(sub) -> None:
         "--recording",
         action="append",
         required=True,
-        metavar="[NAME=]DIR[@A:B]",
-        help="a dataset folder with ground truth, frames A..B-1 (repeatable)",
+        metavar="[NAME=]DIR[@A:B[:S]]",
+        help="a dataset folder with ground truth, frames A..B-1 (every S-th of them: keyframes, a lower rate; "
+        "repeatable)",
     )
     va.add_argument("--no-vo", action="store_true", help="skip the classical VO baseline")
     va.add_argument("--track-scale", type=int, default=1, metavar="N", help="the pipeline's " + TRACK_SCALE_HELP)

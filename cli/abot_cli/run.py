@@ -241,6 +241,7 @@ def run_stream(
             "track_scale": rec.track_cfg.max_scale if rec.track_cfg is not None else None,
             "track_fallbacks": rec.stats["track_fallbacks"],
             "track_steps_shrunk": rec.stats["track_steps_shrunk"],  # the parallax check: a still camera
+            "track_anchored": rec.stats["track_anchored"],  # solved from the tracks' PnP: a wide baseline
             "step_smooth_s": rec.step_filter.tau_s if rec.step_filter is not None else None,
             "lookahead": ahead,  # frames fed through stream(): the next one encoded beside this one
             "frames": traj.n,  # written to the trajectory files (a frame interrupted mid-step is not)
@@ -454,7 +455,8 @@ def add_commands(sub) -> None:
     r.add_argument(
         "source",
         help="file.mp4 | dir/ | a dataset folder (7-Scenes, TartanAir, EuRoC, KITTI, TUM RGB-D; DIR@A:B for frames "
-        "A..B-1) | a ROS bag / MCAP file / ROS 2 bag folder (--topic) | webcam:N | rtsp://... | sim[:SCENE[:TRAJ]]",
+        "A..B-1, DIR@A:B:S every S-th of them) | a ROS bag / MCAP file / ROS 2 bag folder (--topic) | webcam:N | "
+        "rtsp://... | sim[:SCENE[:TRAJ]]",
     )
     r.add_argument(
         "--layout",

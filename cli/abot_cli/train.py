@@ -311,9 +311,9 @@ def add_commands(sub) -> None:
         "--real",
         action="append",
         default=None,
-        metavar="DIR[@A:B]",
+        metavar="DIR[@A:B[:S]]",
         help="a recorded posed sequence in a dataset layout (7-Scenes, TartanAir, EuRoC, KITTI, TUM RGB-D) to "
-        "train on, frames A..B-1 (repeatable; keep a validation split out)",
+        "train on, frames A..B-1 (every S-th of them; repeatable; keep a validation split out)",
     )
     t.add_argument("--real-share", type=float, default=None, help="with --real: the share of clips drawn from them")
     t.add_argument(

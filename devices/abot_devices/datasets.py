@@ -7,7 +7,9 @@ has it, the ground-truth camera-to-world pose in OpenCV camera axes
 (``gt(i)``) and the sensor depth in metres (``frame(i)``, the training side's
 ``PosedSequence``). Depth and mask images are never streamed as frames.
 
-``DIR@A:B`` selects frames A..B-1 of a layout (as Python slices do).
+``DIR@A:B`` selects frames A..B-1 of a layout and ``DIR@A:B:S`` every S-th
+of them (as Python slices do; a keyframe or low-rate recording made from a
+full one: the timestamps stay the recording's).
 """
 
 from __future__ import annotations
@@ -117,8 +119,12 @@ class PosedLayout(FrameSource):
         self.stats = {"frames": 0, "unreadable": 0, "layout": self.layout}
 
     # selection --------------------------------------------------------------
-    def select(self, a: int | None, b: int | None) -> PosedLayout:
-        sl = slice(a, b)
+    def select(self, a: int | None, b: int | None, step: int | None = None) -> PosedLayout:
+        if step is not None and step < 1:
+            raise SourceError(
+                f"{str(self.root)!r}@{a}:{b}:{step}: the step must be a whole number >= 1 (time runs forward)"
+            )
+        sl = slice(a, b, step)
         self.images = self.images[sl]
         self.t_ns = self.t_ns[sl]
         if self.poses is not None:
@@ -126,7 +132,8 @@ class PosedLayout(FrameSource):
         if self.depths is not None:
             self.depths = self.depths[sl]
         if not self.images:
-            raise SourceError(f"{str(self.root)!r}@{a}:{b} selects no frames (the layout has fewer)")
+            sel = f"{a if a is not None else ''}:{b if b is not None else ''}" + (f":{step}" if step else "")
+            raise SourceError(f"{str(self.root)!r}@{sel} selects no frames (the layout has fewer)")
         return self
 
     def __len__(self) -> int:
@@ -460,17 +467,18 @@ def detect_layout(root: Path) -> str | None:
     return None
 
 
-def parse_range(spec: str) -> tuple[str, int | None, int | None]:
-    """``DIR[@A:B]`` -> (DIR, A, B); a bare ``DIR`` selects everything."""
-    m = re.fullmatch(r"(.*)@(-?\d*):(-?\d*)", spec)
+def parse_range(spec: str) -> tuple[str, int | None, int | None, int | None]:
+    """``DIR[@A:B[:S]]`` -> (DIR, A, B, S); a bare ``DIR`` selects everything."""
+    m = re.fullmatch(r"(.*)@(-?\d*):(-?\d*)(?::(-?\d*))?", spec)
     if not m:
-        return spec, None, None
-    return m.group(1), int(m.group(2)) if m.group(2) else None, int(m.group(3)) if m.group(3) else None
+        return spec, None, None, None
+    a, b, s = (int(g) if g else None for g in m.group(2, 3, 4))
+    return m.group(1), a, b, s
 
 
 def open_layout(spec: str, layout: str | None = None) -> PosedLayout:
-    """A dataset folder (``DIR[@A:B]``) as a ``PosedLayout``; ``layout`` forces one of LAYOUTS."""
-    root, a, b = parse_range(spec)
+    """A dataset folder (``DIR[@A:B[:S]]``) as a ``PosedLayout``; ``layout`` forces one of LAYOUTS."""
+    root, a, b, step = parse_range(spec)
     path = Path(root)
     if not path.is_dir():
         raise SourceError(f"{root!r} is not a folder")
@@ -480,4 +488,4 @@ def open_layout(spec: str, layout: str | None = None) -> PosedLayout:
     if name not in READERS:
         raise SourceError(f"unknown layout {name!r}; one of {LAYOUTS} (or 'folder')")
     src = READERS[name](path)
-    return src.select(a, b) if (a is not None or b is not None) else src
+    return src.select(a, b, step) if (a, b, step) != (None, None, None) else src

@@ -133,7 +133,7 @@ def open_source(spec: str, layout: str | None = None, topic: str | None = None) 
     ``sim[:SCENE[:TRAJ]][?frames=N,seed=S,fps=F]``.
 
     A folder in a dataset layout (7-Scenes, TartanAir, EuRoC, KITTI, TUM RGB-D;
-    ``datasets.LAYOUTS``), optionally ``DIR@A:B``, streams its colour frames
+    ``datasets.LAYOUTS``), optionally ``DIR@A:B[:S]``, streams its colour frames
     with their timestamps and ground truth; ``layout="folder"`` reads any
     folder as plain images, ``layout=NAME`` forces a layout."""
     if spec.startswith("webcam:"):
@@ -162,7 +162,7 @@ def open_source(spec: str, layout: str | None = None, topic: str | None = None) 
     if topic is not None:
         raise SourceError(f"--topic {topic!r} is for ROS bags and MCAP files; {spec!r} is not one")
 
-    root, a, b = parse_range(spec)
+    root = parse_range(spec)[0]
     if layout not in (None, "folder") or (layout is None and Path(root).is_dir() and detect_layout(Path(root))):
         return open_layout(spec, layout)
     p = Path(spec)

@@ -237,11 +237,12 @@ def evaluate_sequence(
         T_est = np.stack(T_est)
         fps_ms = rec.graph_latency_ms()
         units = rec.package.units
-        fallbacks = rec.stats["track_fallbacks"]
+        fallbacks, anchored = rec.stats["track_fallbacks"], rec.stats["track_anchored"]
     keep = ("ate_rmse", "rpe_t", "rpe_r", "scale")
     row = {"scene": scene, "trajectory": traj, "seed": seed, "frames": n_frames, "fps": fps, "latency_ms": fps_ms}
     if track_refine:
         row["track_fallbacks"] = fallbacks
+        row["track_anchored"] = anchored
     for name, T in (("model", T_est), ("constant_velocity", constant_velocity(T_gt))) + (
         (("classical_vo", classical_vo(images, cam.K)),) if vo else ()
     ):

@@ -291,6 +291,7 @@ class StreamingReconstructor:
             "dense_frames": 0,
             "track_fallbacks": 0,
             "track_steps_shrunk": 0,
+            "track_anchored": 0,
         }
         self._track_prev: tuple[np.ndarray, np.ndarray, float] | None = None  # gray, depth, focal of frame n-1
         self._gray_prev: np.ndarray | None = None  # the last admitted frame's track image
@@ -659,6 +660,7 @@ class StreamingReconstructor:
             track_info.update(T_model=T_model, focal_px=f_prev)
             self.stats["track_fallbacks"] += int(track_info["used"] == 0)
             self.stats["track_steps_shrunk"] += int("length_scale" in track_info)
+            self.stats["track_anchored"] += int(track_info["anchored"] > 0)
         lat["tracks"] = (time.perf_counter() - t0) * 1e3
         self._track_ms += lat["tracks"]
         self._track_calls += 1

@@ -34,7 +34,16 @@ validation and the held-out means); ``full`` the refined translation too
 (right where the depth is: fields, rooms seen from a distance, and on
 recorded motion that changes speed, where the model's own step length does
 not follow; wrong on the simulator's fast constant-speed drives). The
-figures per mode are in ``models/MODEL_CARD.md``. numpy + OpenCV only.
+figures per mode are in ``models/MODEL_CARD.md``.
+
+Wide baselines (keyframes, dropped frames, a low camera rate, a fast turn):
+the solve starts at the model's pose, and a rotation the model got several
+degrees wrong puts most tracks outside the mistrack bound and holds the
+solve near the model (0.5-1.4 deg left of a 6-deg error). Where fewer than
+``anchor_below`` of the tracks agree with the model's pose, a PnP-RANSAC fit
+of the tracks on the model's depth becomes the pose the solve starts from
+and the prior's centre (the model's step length kept, except in ``full``)
+when it explains clearly more tracks. numpy + OpenCV only.
 """
 
 from __future__ import annotations
@@ -69,7 +78,14 @@ class TrackConfig:
     zero: real handheld footage moves more on all but a few percent of its
     frames (7-Scenes: 5th percentile 0.135 px), while a real still camera's
     track noise (EuRoC) is 0.07-0.21 px, so some of its frames still pass
-    (docs/training_log.md)."""
+    (docs/training_log.md).
+
+    The anchor (see the module docstring): where fewer than ``anchor_below``
+    of the tracks land within the mistrack bound's pixels (``4 gate
+    sigma_px``) of where the model's pose puts them, PnP-RANSAC on
+    them (``anchor_px`` reprojection threshold) replaces the model's pose as
+    the solve's start and the prior's centre when its inliers are at least
+    ``min_tracks`` and 1.5x the tracks the model's pose kept; 0 turns it off."""
 
     mode: str = "direction"
     max_corners: int = 400
@@ -90,6 +106,8 @@ class TrackConfig:
     parallax_ratio: float = 0.3
     parallax_min_px: float = 0.3
     still_px: float = 0.1
+    anchor_below: float = 0.5
+    anchor_px: float = 2.0
     max_scale: int = 1
 
     def __post_init__(self):
@@ -153,6 +171,26 @@ def klt_tracks(
     return a, b
 
 
+def _pnp_anchor(X: np.ndarray, b: np.ndarray, K: np.ndarray, px: float) -> tuple[np.ndarray, int]:
+    """PnP-RANSAC of the points ``X`` (previous camera) on their tracks ``b``,
+    refined on its inliers: ``(rvec, tvec)`` of ``T_cur_prev`` as one
+    6-vector, and the inlier count (0 where it fails)."""
+    import cv2
+
+    try:
+        ok, rv, tv, inl = cv2.solvePnPRansac(
+            X, b, K, None, iterationsCount=200, reprojectionError=px, confidence=0.999, flags=cv2.SOLVEPNP_EPNP
+        )
+        if not ok or inl is None or len(inl) < 6:
+            return np.zeros(6), 0
+        inl = inl.ravel()
+        ok, rv, tv = cv2.solvePnP(X[inl], b[inl], K, None, rv, tv, useExtrinsicGuess=True)
+    except cv2.error:  # degenerate (collinear, all points at one spot)
+        return np.zeros(6), 0
+    x = np.concatenate([rv.ravel(), tv.ravel()]).astype(np.float64)
+    return (x, int(len(inl))) if ok and np.isfinite(x).all() else (np.zeros(6), 0)
+
+
 def refine_step(
     gray_prev: np.ndarray,
     gray_cur: np.ndarray,
@@ -167,13 +205,14 @@ def refine_step(
     units); ``focal_px``: the pinhole focal at this resolution, principal
     point at the image centre; ``tracks``: ``klt_tracks(gray_prev, gray_cur,
     cfg)`` when already computed (the reconstructor tracks while the graphs
-    run). Returns the refined pose and ``{tracks, used, rot_change_deg}``;
-    with fewer than ``min_tracks`` usable tracks the model's pose comes back
-    unchanged (``used`` 0)."""
+    run). Returns the refined pose and ``{tracks, used, rot_change_deg,
+    anchored}`` (``anchored``: the PnP anchor's inliers, 0 where the solve
+    started at the model's pose); with fewer than ``min_tracks`` usable
+    tracks the model's pose comes back unchanged (``used`` 0)."""
     import cv2
 
     H, W = depth_prev.shape
-    info = {"tracks": 0, "used": 0, "rot_change_deg": 0.0}
+    info = {"tracks": 0, "used": 0, "rot_change_deg": 0.0, "anchored": 0}
     if not (np.isfinite(focal_px) and focal_px > 0):
         return T_prev_cur, info
     a, b = klt_tracks(gray_prev, gray_cur, cfg) if tracks is None else tracks
@@ -197,6 +236,45 @@ def refine_step(
     T_cp = inv_T(T_prev_cur)
     x_m = np.concatenate([cv2.Rodrigues(T_cp[:3, :3])[0].ravel(), T_cp[:3, 3]])
     step = np.linalg.norm(x_m[3:])
+
+    def project(x):
+        uv, J = cv2.projectPoints(X, x[:3], x[3:], K, None)
+        return uv.reshape(-1, 2), J[:, :6].reshape(-1, 2, 6)  # [N, 2], [N, 2, 6]
+
+    def at(x):
+        """The projection, its Jacobian, each point's depth direction ``jz``
+        (``d uv / d z``) and the depth's weight ``kappa`` at pose ``x``: the
+        depth's share of each covariance is fixed there for the whole solve
+        (re-evaluated at every iterate, a larger translation would widen
+        every covariance and so look cheaper: the solve ran away)."""
+        uv, J = project(x)
+        eps = 1e-3
+        uv_z = cv2.projectPoints(X * (1 + eps), x[:3], x[3:], K, None)[0].reshape(-1, 2)
+        jz = (uv_z - uv) / (eps * z[:, None])  # [N, 2]
+        # C = sigma^2 I + s_z^2 j j^T, inverted by Sherman-Morrison:
+        # C^-1 = (I - kappa j j^T) / sigma^2, kappa = s_z^2 / (sigma^2 + s_z^2 |j|^2)
+        s2 = (cfg.depth_rel * z) ** 2  # [N] the depth's variance
+        return uv, J, jz, s2 / (cfg.sigma_px**2 + s2 * (jz * jz).sum(1))
+
+    def mahalanobis2(uv, jz, kappa):
+        r = uv - b
+        return ((r * r).sum(1) - kappa * (jz * r).sum(1) ** 2) / cfg.sigma_px**2  # [N]
+
+    uv, J, jz, kappa = at(x_m)
+    # agreement in plain pixels: the depth-discounted residual forgives a
+    # wrong rotation along the epipolar lines, where depth_rel 8 explains
+    # almost any shift
+    agree = int((((uv - b) ** 2).sum(1) < (4 * cfg.gate * cfg.sigma_px) ** 2).sum())
+    if cfg.anchor_below > 0 and agree < cfg.anchor_below * len(a):
+        x_pnp, n_pnp = _pnp_anchor(X, b, K, cfg.anchor_px)
+        if n_pnp >= max(cfg.min_tracks, 1.5 * agree):
+            if cfg.mode != "full":  # the tracks' direction at the model's step length
+                n = np.linalg.norm(x_pnp[3:])
+                x_pnp[3:] = x_pnp[3:] / n * step if n > 1e-12 else x_m[3:]
+            x_m = x_pnp
+            step = np.linalg.norm(x_m[3:])
+            info["anchored"] = n_pnp
+            uv, J, jz, kappa = at(x_m)
     I_m = np.zeros((6, 6))
     I_m[:3, :3] = np.eye(3) / cfg.prior_rot_rad**2
     d = x_m[3:] / step if step > 1e-12 else np.zeros(3)
@@ -204,22 +282,6 @@ def refine_step(
     s_across = cfg.prior_trans_rel * step + cfg.prior_trans_m
     s_along = cfg.prior_length_rel * step + cfg.prior_trans_m
     I_m[3:, 3:] = (np.eye(3) - along) / s_across**2 + along / s_along**2
-
-    def project(x):
-        uv, J = cv2.projectPoints(X, x[:3], x[3:], K, None)
-        return uv.reshape(-1, 2), J[:, :6].reshape(-1, 2, 6)  # [N, 2], [N, 2, 6]
-
-    # The depth's share of each point's covariance is fixed at the model's pose:
-    # re-evaluated at every iterate, a larger translation would widen every
-    # covariance and so look cheaper (the solve ran away).
-    uv, J = project(x_m)
-    eps = 1e-3
-    uv_z = cv2.projectPoints(X * (1 + eps), x_m[:3], x_m[3:], K, None)[0].reshape(-1, 2)
-    jz = (uv_z - uv) / (eps * z[:, None])  # [N, 2] d uv / d z
-    # C = sigma^2 I + s_z^2 j j^T, inverted by Sherman-Morrison:
-    # C^-1 = (I - kappa j j^T) / sigma^2, kappa = s_z^2 / (sigma^2 + s_z^2 |j|^2)
-    s2 = (cfg.depth_rel * z) ** 2  # [N] the depth's variance
-    kappa = s2 / (cfg.sigma_px**2 + s2 * (jz * jz).sum(1))  # [N]
     keep = None
     x = x_m.copy()
     for it in range(cfg.iterations):
@@ -227,9 +289,9 @@ def refine_step(
             uv, J = project(x)
         r = uv - b  # [N, 2]
         jr = (jz * r).sum(1)  # [N]
-        m2 = ((r * r).sum(1) - kappa * jr**2) / cfg.sigma_px**2  # [N] squared Mahalanobis residual
+        m2 = mahalanobis2(uv, jz, kappa)  # [N] squared Mahalanobis residual
         if keep is None:
-            keep = m2 < (4 * cfg.gate) ** 2  # mistracks, judged at the model's pose
+            keep = m2 < (4 * cfg.gate) ** 2  # mistracks, judged at the start (the model's pose or the anchor)
             if keep.sum() < cfg.min_tracks:
                 return T_prev_cur, info
         w = np.where(m2 < cfg.gate**2, 1.0, cfg.gate / np.sqrt(np.maximum(m2, 1e-12))) * keep  # [N] Huber

@@ -66,6 +66,13 @@ def test_selection_and_a_forced_layout(tmp_path, cam, rendered):
     np.testing.assert_allclose(sub.gt(0)["T_world_cam"], rendered[2]["T_world_cam"])
     with pytest.raises(SourceError, match="selects no frames"):
         open_source(f"{root}@10:12")
+    every = open_source(f"{root}@1::3")  # keyframes: every third frame from frame 1, the recording's timestamps
+    assert len(every) == len(range(1, N, 3))
+    np.testing.assert_allclose(every.gt(1)["T_world_cam"], rendered[4]["T_world_cam"])
+    np.testing.assert_allclose(np.diff([f.t_ns for f in every]), 3e9 / 30, atol=1)
+    for bad in ("0", "-1"):
+        with pytest.raises(SourceError, match="step must be"):
+            open_source(f"{root}@0:{N}:{bad}")
     plain = open_source(str(root), layout="folder")
     assert len(list(plain)) == 2 * N  # read as plain images: colour and depth alike
     with pytest.raises(SourceError, match="none of the dataset layouts"):

@@ -72,6 +72,32 @@ def test_a_still_camera_that_the_model_sees_moving_is_stopped_by_the_parallax_ch
         assert np.linalg.norm(T[:3, 3]) == pytest.approx(np.linalg.norm(driving[:3, 3]), rel=1e-9)
 
 
+@pytest.mark.parametrize("scene,traj,seed", SEQS)
+def test_a_wide_baseline_the_model_turned_wrong_is_solved_from_the_tracks_pnp(scene, traj, seed):
+    """A 4-fps pair (0.18-1.8 m and up to 3.5 deg apart) with the model's
+    rotation 8 deg off: most tracks miss the mistrack bound at the model's
+    pose, and the solve held near it ends 0.75-1.9 deg from the truth
+    (measured; asserted > 0.6). The PnP anchor brings it to 0.08-0.30 deg
+    (asserted < 0.45), ``direction`` still at the model's step length. 1.5
+    deg off, the model's pose is kept as the start: bit-equal to no anchor."""
+    cam = SimCamera(scene, traj, n_frames=6, width=224, height=126, seed=seed, fps=4.0)
+    a, b = cam.frame_with_gt(2), cam.frame_with_gt(3)
+    g0, g1 = (cv2.cvtColor(x["image"], cv2.COLOR_RGB2GRAY) for x in (a, b))
+    true, f = inv_T(a["T_world_cam"]) @ b["T_world_cam"], cam.K[0, 0]
+    axis = np.array([0.6, -0.7, 0.39]) / np.linalg.norm([0.6, -0.7, 0.39])
+    bad = make_T(true[:3, :3] @ so3_exp(np.radians(8.0) * axis), 0.5 * true[:3, 3])
+    T_off, info_off = refine_step(g0, g1, a["depth"], f, bad, TrackConfig(anchor_below=0.0))
+    T, info = refine_step(g0, g1, a["depth"], f, bad, TrackConfig())
+    assert info_off["anchored"] == 0 and rot_deg(T_off[:3, :3].T @ true[:3, :3]) > 0.6
+    assert info["anchored"] >= 50 and info["used"] > info_off["used"]
+    assert rot_deg(T[:3, :3].T @ true[:3, :3]) < 0.45
+    assert np.linalg.norm(T[:3, 3]) == pytest.approx(np.linalg.norm(bad[:3, 3]), rel=1e-9)
+    near = make_T(true[:3, :3] @ so3_exp(np.radians(1.5) * axis), 0.5 * true[:3, 3])
+    T_off, _ = refine_step(g0, g1, a["depth"], f, near, TrackConfig(anchor_below=0.0))
+    T, info = refine_step(g0, g1, a["depth"], f, near, TrackConfig())
+    assert info["anchored"] == 0 and np.array_equal(T, T_off)
+
+
 def test_no_texture_or_no_focal_returns_the_model_pose():
     flat = np.full((126, 224), 128, np.uint8)
     T0 = make_T(so3_exp(np.array([0.01, 0.0, 0.0])), np.array([0.0, 0.0, 0.1]))

@@ -67,7 +67,7 @@ class Augment:
 
 
 class RealClips:
-    """Endless clips from recorded posed sequences (``DIR[@A:B]`` specs in a
+    """Endless clips from recorded posed sequences (``DIR[@A:B[:S]]`` specs in a
     dataset layout), each frame, depth and intrinsics fitted to ``height x
     width`` with the SDK's ``fit`` (``abot_edge.preprocess``)."""
 
