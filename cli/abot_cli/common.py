@@ -73,12 +73,13 @@ def check_track_scale(scale: int) -> int:
     return scale
 
 
-def track_mode(mode: str | None, scale: int = 1):
-    """``--track-refine`` and ``--track-scale`` -> the reconstructor's
-    ``track_refine`` (``abot_edge.tracks.track_setting``; None for off)."""
+def track_mode(mode: str | None, scale: int = 1, direction: str = "model"):
+    """``--track-refine``, ``--track-scale`` and ``--track-direction`` -> the
+    reconstructor's ``track_refine`` (``abot_edge.tracks.track_setting``;
+    None for off)."""
     from abot_edge.tracks import track_setting
 
-    return track_setting(mode, check_track_scale(scale))
+    return track_setting(mode, check_track_scale(scale), direction)
 
 
 def step_smooth(v: float | None, default: float | str | None = None) -> float | str | None:

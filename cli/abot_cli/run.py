@@ -68,6 +68,7 @@ def run_stream(
     dense_every: int = 1,
     track_refine: str | None = "direction",
     track_scale: int = 1,
+    track_direction: str = "model",
     step_smooth: float | None = None,
     max_frames: int | None = None,
     stride: int = 1,
@@ -115,7 +116,7 @@ def run_stream(
     load_package(model, verify_checksums=False)  # a bad package is the first error, before the source's
     source = open_source(spec, layout=layout, topic=topic)
     ahead = lookahead == "on" or (lookahead == "auto" and not getattr(source, "live", False))
-    tracks = track_mode(track_refine, track_scale)
+    tracks = track_mode(track_refine, track_scale, track_direction)
     rec = StreamingReconstructor(
         model,
         provider=provider,
@@ -239,9 +240,11 @@ def run_stream(
             "pose_only": pose_only,
             "track_refine": rec.track_cfg.mode if rec.track_cfg is not None else None,
             "track_scale": rec.track_cfg.max_scale if rec.track_cfg is not None else None,
+            "track_direction": rec.track_cfg.direction if rec.track_cfg is not None else None,
             "track_fallbacks": rec.stats["track_fallbacks"],
             "track_steps_shrunk": rec.stats["track_steps_shrunk"],  # the parallax check: a still camera
             "track_anchored": rec.stats["track_anchored"],  # solved from the tracks' PnP: a wide baseline
+            "track_direction_from_tracks": rec.stats["track_direction_from_tracks"],  # the model's direction replaced
             "step_smooth_s": rec.step_filter.tau_s if rec.step_filter is not None else None,
             "lookahead": ahead,  # frames fed through stream(): the next one encoded beside this one
             "frames": traj.n,  # written to the trajectory files (a frame interrupted mid-step is not)
@@ -342,6 +345,7 @@ RUN_OPTIONS = (
     "dense_every",
     "track_refine",
     "track_scale",
+    "track_direction",
     "step_smooth",
     "max_frames",
     "stride",
@@ -498,6 +502,14 @@ def add_commands(sub) -> None:
         help="track on the camera frame at up to N times the model input's resolution (default 1: the input; "
         "finer tracks stop a still camera dead and helped real handheld footage, not the simulator: "
         "docs/evaluation.md)",
+    )
+    r.add_argument(
+        "--track-direction",
+        default="model",
+        choices=("model", "tracks"),
+        help="the direction the track correction holds each step to: the model's own (default) or, where the "
+        "tracks' parallax measures one that fits them clearly better, the tracks' (better on real handheld and "
+        "fast footage, worse on the simulator's drives: docs/evaluation.md)",
     )
     r.add_argument(
         "--step-smooth",

@@ -238,11 +238,13 @@ def evaluate_sequence(
         fps_ms = rec.graph_latency_ms()
         units = rec.package.units
         fallbacks, anchored = rec.stats["track_fallbacks"], rec.stats["track_anchored"]
+        from_tracks = rec.stats["track_direction_from_tracks"]
     keep = ("ate_rmse", "rpe_t", "rpe_r", "scale")
     row = {"scene": scene, "trajectory": traj, "seed": seed, "frames": n_frames, "fps": fps, "latency_ms": fps_ms}
     if track_refine:
         row["track_fallbacks"] = fallbacks
         row["track_anchored"] = anchored
+        row["track_direction_from_tracks"] = from_tracks
     for name, T in (("model", T_est), ("constant_velocity", constant_velocity(T_gt))) + (
         (("classical_vo", classical_vo(images, cam.K)),) if vo else ()
     ):

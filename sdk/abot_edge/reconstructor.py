@@ -292,6 +292,7 @@ class StreamingReconstructor:
             "track_fallbacks": 0,
             "track_steps_shrunk": 0,
             "track_anchored": 0,
+            "track_direction_from_tracks": 0,
         }
         self._track_prev: tuple[np.ndarray, np.ndarray, float] | None = None  # gray, depth, focal of frame n-1
         self._gray_prev: np.ndarray | None = None  # the last admitted frame's track image
@@ -661,6 +662,7 @@ class StreamingReconstructor:
             self.stats["track_fallbacks"] += int(track_info["used"] == 0)
             self.stats["track_steps_shrunk"] += int("length_scale" in track_info)
             self.stats["track_anchored"] += int(track_info["anchored"] > 0)
+            self.stats["track_direction_from_tracks"] += int(track_info["direction_from_tracks"])
         lat["tracks"] = (time.perf_counter() - t0) * 1e3
         self._track_ms += lat["tracks"]
         self._track_calls += 1

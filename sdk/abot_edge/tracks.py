@@ -43,7 +43,18 @@ solve near the model (0.5-1.4 deg left of a 6-deg error). Where fewer than
 ``anchor_below`` of the tracks agree with the model's pose, a PnP-RANSAC fit
 of the tracks on the model's depth becomes the pose the solve starts from
 and the prior's centre (the model's step length kept, except in ``full``)
-when it explains clearly more tracks. numpy + OpenCV only.
+when it explains clearly more tracks.
+
+The model's step direction is a prior, not a measurement, on real handheld
+and fast footage (it points forward; docs/training_log.md), and a wrong
+direction held by the tight prior across it bends the rotation: on
+TartanAir the refined rotation was 2.1 deg off (median) with the model's
+direction and 0.5 with the true one. Where the tracks show enough parallax
+for their own essential matrix to fix a direction, and that direction is
+far from the model's and explains the tracks clearly better, it can replace
+the model's in the prior (``TrackConfig.direction = "tracks"``, the model's
+step length kept; not the default: the simulator's drives and walks, where
+the model's direction is right, get worse). numpy + OpenCV only.
 """
 
 from __future__ import annotations
@@ -55,6 +66,7 @@ import numpy as np
 from .se3 import inv_T
 
 MODES = ("rotation", "direction", "full")
+DIRECTIONS = ("model", "tracks")
 
 
 @dataclass(frozen=True)
@@ -85,7 +97,16 @@ class TrackConfig:
     sigma_px``) of where the model's pose puts them, PnP-RANSAC on
     them (``anchor_px`` reprojection threshold) replaces the model's pose as
     the solve's start and the prior's centre when its inliers are at least
-    ``min_tracks`` and 1.5x the tracks the model's pose kept; 0 turns it off."""
+    ``min_tracks`` and 1.5x the tracks the model's pose kept; 0 turns it off.
+
+    ``direction``: the direction the prior holds the translation to:
+    ``"model"`` (the default) the model's own; ``"tracks"`` (see the module
+    docstring) the tracks' essential matrix's where their parallax after its
+    rotation is at least ``direction_parallax_px`` (median) and its
+    direction is more than ``direction_min_deg`` from the model's and fits
+    the tracks at least twice as well (Sampson distance), at the model's
+    step length. Better on every real recording measured, worse in the
+    simulator (docs/evaluation.md): not the default."""
 
     mode: str = "direction"
     max_corners: int = 400
@@ -108,11 +129,16 @@ class TrackConfig:
     still_px: float = 0.1
     anchor_below: float = 0.5
     anchor_px: float = 2.0
+    direction: str = "model"
+    direction_parallax_px: float = 1.5
+    direction_min_deg: float = 30.0
     max_scale: int = 1
 
     def __post_init__(self):
         if self.mode not in MODES:
             raise ValueError(f"unknown {self.mode=}; one of {MODES}")
+        if self.direction not in DIRECTIONS:
+            raise ValueError(f"unknown {self.direction=}; one of {DIRECTIONS}")
         if not (isinstance(self.max_scale, int) and 1 <= self.max_scale <= 8):
             raise ValueError(f"max_scale={self.max_scale!r} must be an integer from 1 to 8")
 
@@ -126,12 +152,15 @@ class TrackConfig:
         return asdict(self)
 
 
-def track_setting(mode: str | None, max_scale: int = 1) -> str | TrackConfig | None:
+def track_setting(mode: str | None, max_scale: int = 1, direction: str = "model") -> str | TrackConfig | None:
     """The reconstructor's ``track_refine`` for a mode (None / "off": no
-    tracks) and a track resolution (``TrackConfig.max_scale``)."""
+    tracks), a track resolution (``TrackConfig.max_scale``) and the prior's
+    direction (``TrackConfig.direction``)."""
     if mode in (None, "off"):
         return None
-    return mode if max_scale == 1 else TrackConfig(mode=mode, max_scale=max_scale)
+    if (max_scale, direction) == (1, "model"):
+        return mode
+    return TrackConfig(mode, max_scale=max_scale, direction=direction)
 
 
 def to_gray_u8(frame: np.ndarray) -> np.ndarray:
@@ -171,6 +200,59 @@ def klt_tracks(
     return a, b
 
 
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def _sampson_px2(E: np.ndarray, x1: np.ndarray, x2: np.ndarray, f: float) -> float:
+    """Median Sampson distance (px^2 at focal ``f``) of normalised homogeneous
+    ``x1 -> x2`` under ``x2^T E x1 = 0``."""
+    Ex1, Etx2 = x1 @ E.T, x2 @ E
+    num = np.sum(x2 * Ex1, 1) ** 2
+    den = Ex1[:, 0] ** 2 + Ex1[:, 1] ** 2 + Etx2[:, 0] ** 2 + Etx2[:, 1] ** 2
+    return float(np.median(num / np.maximum(den, 1e-18))) * f * f
+
+
+def _tracks_direction(a: np.ndarray, b: np.ndarray, K: np.ndarray, d_model: np.ndarray, cfg) -> np.ndarray | None:
+    """The camera's motion direction (unit, previous camera) from the tracks'
+    essential matrix where it is measured and the model's ``d_model`` is not
+    (see ``TrackConfig``), else None."""
+    import cv2
+
+    if len(a) < max(15, cfg.min_tracks):
+        return None
+    try:
+        E, m = cv2.findEssentialMat(a, b, K, cv2.RANSAC, 0.999, 1.0)
+        if E is None or E.shape != (3, 3):
+            return None
+        n, R, t, m = cv2.recoverPose(E, a, b, K, mask=m)
+    except cv2.error:  # degenerate: no parallax, too few distinct tracks
+        return None
+    inl = m.ravel() > 0
+    if n < 0.6 * len(a):
+        return None
+    Ki = np.linalg.inv(K)
+    x1, x2 = np.c_[a[inl], np.ones(n)] @ Ki.T, np.c_[b[inl], np.ones(n)] @ Ki.T
+    rot = x1 @ (K @ R @ Ki).T  # where the rotation alone takes them (homogeneous pixels)
+    if np.median(np.linalg.norm(rot[:, :2] / rot[:, 2:] - b[inl], axis=1)) < cfg.direction_parallax_px:
+        return None
+    t = t.ravel() / np.linalg.norm(t)  # X_cur = R X_prev + t
+    d = -R.T @ t  # the camera's motion in the previous frame
+    if np.degrees(np.arccos(np.clip(d @ d_model, -1.0, 1.0))) <= cfg.direction_min_deg:
+        return None
+    f = K[0, 0]
+    if _sampson_px2(_skew(-R @ d_model) @ R, x1, x2, f) <= 4.0 * max(_sampson_px2(_skew(t) @ R, x1, x2, f), 0.05**2):
+        return None
+    return d
+
+
+def _model_kept(info: dict) -> dict:
+    """``info`` of a solve that gave up: the model's pose comes back as it was."""
+    info["direction_from_tracks"] = False
+    info["anchored"] = 0
+    return info
+
+
 def _pnp_anchor(X: np.ndarray, b: np.ndarray, K: np.ndarray, px: float) -> tuple[np.ndarray, int]:
     """PnP-RANSAC of the points ``X`` (previous camera) on their tracks ``b``,
     refined on its inliers: ``(rvec, tvec)`` of ``T_cur_prev`` as one
@@ -206,19 +288,31 @@ def refine_step(
     point at the image centre; ``tracks``: ``klt_tracks(gray_prev, gray_cur,
     cfg)`` when already computed (the reconstructor tracks while the graphs
     run). Returns the refined pose and ``{tracks, used, rot_change_deg,
-    anchored}`` (``anchored``: the PnP anchor's inliers, 0 where the solve
-    started at the model's pose); with fewer than ``min_tracks`` usable
+    anchored, direction_from_tracks}`` (``anchored``: the PnP anchor's
+    inliers, 0 where the solve started at the model's pose;
+    ``direction_from_tracks``: the prior held the tracks' direction); with fewer than ``min_tracks`` usable
     tracks the model's pose comes back unchanged (``used`` 0)."""
     import cv2
 
     H, W = depth_prev.shape
-    info = {"tracks": 0, "used": 0, "rot_change_deg": 0.0, "anchored": 0}
+    info = {"tracks": 0, "used": 0, "rot_change_deg": 0.0, "anchored": 0, "direction_from_tracks": False}
     if not (np.isfinite(focal_px) and focal_px > 0):
         return T_prev_cur, info
     a, b = klt_tracks(gray_prev, gray_cur, cfg) if tracks is None else tracks
     info["tracks"] = len(a)
     if len(a) < cfg.min_tracks:
         return T_prev_cur, info
+    cx, cy = W / 2 - 0.5, H / 2 - 0.5  # the image centre in OpenCV pixel coordinates
+    K = np.array([[focal_px, 0, cx], [0, focal_px, cy], [0, 0, 1.0]])
+    T_model = T_prev_cur
+    length = np.linalg.norm(T_prev_cur[:3, 3])
+    info["direction_from_tracks"] = False
+    if cfg.direction == "tracks" and length > 1e-12:
+        d = _tracks_direction(a, b, K, T_prev_cur[:3, 3] / length, cfg)
+        if d is not None:
+            T_prev_cur = T_prev_cur.copy()
+            T_prev_cur[:3, 3] = d * length
+            info["direction_from_tracks"] = True
     z = cv2.remap(
         np.ascontiguousarray(depth_prev, np.float32),
         a[:, :1].astype(np.float32),
@@ -228,10 +322,8 @@ def refine_step(
     ok = np.isfinite(z) & (z > 1e-3)
     a, b, z = a[ok], b[ok], z[ok].astype(np.float64)
     if len(a) < cfg.min_tracks:
-        return T_prev_cur, info
-    cx, cy = W / 2 - 0.5, H / 2 - 0.5  # the image centre in OpenCV pixel coordinates
+        return T_model, _model_kept(info)
     X = np.stack([(a[:, 0] - cx) / focal_px * z, (a[:, 1] - cy) / focal_px * z, z], 1)  # [N, 3] previous camera
-    K = np.array([[focal_px, 0, cx], [0, focal_px, cy], [0, 0, 1.0]])
     # unknowns: Rodrigues vector and translation of T_cur_prev (what projectPoints takes)
     T_cp = inv_T(T_prev_cur)
     x_m = np.concatenate([cv2.Rodrigues(T_cp[:3, :3])[0].ravel(), T_cp[:3, 3]])
@@ -293,7 +385,7 @@ def refine_step(
         if keep is None:
             keep = m2 < (4 * cfg.gate) ** 2  # mistracks, judged at the start (the model's pose or the anchor)
             if keep.sum() < cfg.min_tracks:
-                return T_prev_cur, info
+                return T_model, _model_kept(info)
         w = np.where(m2 < cfg.gate**2, 1.0, cfg.gate / np.sqrt(np.maximum(m2, 1e-12))) * keep  # [N] Huber
         Jj = np.einsum("nki,nk->ni", J, jz)  # [N, 6]
         Jw = (J * w[:, None, None]).reshape(-1, 6)  # [2N, 6]
@@ -308,7 +400,7 @@ def refine_step(
     T[:3, 3] = x[3:]
     out = inv_T(T)
     if cfg.mode == "rotation":
-        out[:3, 3] = T_prev_cur[:3, 3]
+        out[:3, 3] = T_model[:3, 3]
     elif cfg.mode == "direction":
         n = np.linalg.norm(out[:3, 3])
         out[:3, 3] = out[:3, 3] / n * step if n > 1e-12 else T_prev_cur[:3, 3]

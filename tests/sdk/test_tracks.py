@@ -98,6 +98,46 @@ def test_a_wide_baseline_the_model_turned_wrong_is_solved_from_the_tracks_pnp(sc
     assert info["anchored"] == 0 and np.array_equal(T, T_off)
 
 
+def _synthetic_tracks(step_dir, n=300, noise_px=0.1, seed=0):
+    """Points 2-6 m ahead seen from two cameras 0.15 m apart along
+    ``step_dir`` (previous camera's frame) with a 2-deg turn: the tracks of a
+    224x126 camera at focal 160, the truth ``T_prev_cur`` and ``K``."""
+    rng = np.random.default_rng(seed)
+    K = np.array([[160.0, 0, 111.5], [0, 160.0, 62.5], [0, 0, 1]])
+    uv = rng.uniform([5, 5], [219, 121], (n, 2))
+    z = rng.uniform(2.0, 6.0, n)
+    X = np.c_[(uv - K[:2, 2]) / 160.0 * z[:, None], z]
+    true = make_T(so3_exp(np.radians([0.5, 2.0, 0.3])), 0.15 * np.asarray(step_dir) / np.linalg.norm(step_dir))
+    Xc = (X - true[:3, 3]) @ true[:3, :3]  # in the current camera
+    uv1 = Xc[:, :2] / Xc[:, 2:] * 160.0 + K[:2, 2] + rng.normal(0, noise_px, (n, 2))
+    return uv, uv1, true, K
+
+
+def test_the_tracks_direction_replaces_a_model_direction_they_contradict():
+    """The model's step points forward while the camera moved sideways
+    (handheld footage): the tracks' essential matrix gives the direction
+    back (14 deg off at 0.1-px noise against the model's 100: a narrow lens
+    pins a sideways step's forward part poorly); a model direction the
+    tracks agree with is left alone, and so is one the parallax cannot check
+    (a turn on the spot)."""
+    from abot_edge.tracks import _tracks_direction
+
+    cfg = TrackConfig(direction="tracks")
+    a, b, true, K = _synthetic_tracks([1.0, 0.1, -0.2])
+    d = _tracks_direction(a, b, K, np.array([0.0, 0.0, 1.0]), cfg)
+    t = true[:3, 3] / np.linalg.norm(true[:3, 3])
+    angle = lambda u, v: np.degrees(np.arccos(np.clip(u @ v, -1, 1)))  # noqa: E731
+    assert d is not None and angle(d, t) < 20.0 and angle(np.array([0.0, 0.0, 1.0]), t) > 95.0
+    assert _tracks_direction(a, b, K, t, cfg) is None  # the model was right
+    near = t + np.array([0.0, 0.2, 0.0])  # ~11 deg off: inside direction_min_deg
+    assert _tracks_direction(a, b, K, near / np.linalg.norm(near), cfg) is None
+    a, b, _, K = _synthetic_tracks([1.0, 0.0, 0.0])
+    b = a + (b - a) * 0.0 + (b - a).mean(0)  # one shift for all: no parallax to measure
+    assert _tracks_direction(a, b, K, np.array([0.0, 0.0, 1.0]), cfg) is None
+    with pytest.raises(ValueError, match="direction"):
+        TrackConfig(direction="imu")
+
+
 def test_no_texture_or_no_focal_returns_the_model_pose():
     flat = np.full((126, 224), 128, np.uint8)
     T0 = make_T(so3_exp(np.array([0.01, 0.0, 0.0])), np.array([0.0, 0.0, 0.1]))
