@@ -110,8 +110,8 @@ def test_run_on_video_writes_all_outputs(tiny_package, video, tmp_path, capsys):
     assert s3["track_scale"] == 1 and 0 <= s3["track_anchored"] <= 5 - s3["track_fallbacks"]
     assert s3["track_direction"] == "model" and s3["track_direction_from_tracks"] == 0
     out4 = tmp_path / "tracks_dir"
-    argv[argv.index(str(out3))] = str(out4)
-    assert main([*argv, "--track-direction", "tracks"]) == 0
+    argv4 = [str(out4) if a == str(out3) else a for a in argv]
+    assert main([*argv4, "--track-direction", "tracks"]) == 0
     s4 = json.loads((out4 / "summary.json").read_text())
     assert s4["track_direction"] == "tracks" and 0 <= s4["track_direction_from_tracks"] <= 5
     assert main([*argv, "--track-refine", "rotation", "--track-scale", "2"]) == 0
