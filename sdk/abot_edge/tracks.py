@@ -290,8 +290,9 @@ def refine_step(
     run). Returns the refined pose and ``{tracks, used, rot_change_deg,
     anchored, direction_from_tracks}`` (``anchored``: the PnP anchor's
     inliers, 0 where the solve started at the model's pose;
-    ``direction_from_tracks``: the prior held the tracks' direction); with fewer than ``min_tracks`` usable
-    tracks the model's pose comes back unchanged (``used`` 0)."""
+    ``direction_from_tracks``: the prior held the tracks' direction); with
+    fewer than ``min_tracks`` usable tracks the model's pose comes back
+    unchanged (``used`` 0)."""
     import cv2
 
     H, W = depth_prev.shape
@@ -306,7 +307,6 @@ def refine_step(
     K = np.array([[focal_px, 0, cx], [0, focal_px, cy], [0, 0, 1.0]])
     T_model = T_prev_cur
     length = np.linalg.norm(T_prev_cur[:3, 3])
-    info["direction_from_tracks"] = False
     if cfg.direction == "tracks" and length > 1e-12:
         d = _tracks_direction(a, b, K, T_prev_cur[:3, 3] / length, cfg)
         if d is not None:
