@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from abot_edge.errors import AbotEdgeError, InputError
+from abot_edge.tracks import DIRECTIONS
 from abot_edge.tracks import MODES as TRACK_MODES
 
 from .common import STEP_SMOOTH_HELP, check_track_scale, step_smooth, track_mode
@@ -46,6 +47,7 @@ def cmd_heldout(args) -> int:
         fps=args.fps,
         track_refine=track_mode(getattr(args, "track_refine", None)),
         track_scale=check_track_scale(args.track_scale),
+        track_direction=args.track_direction,
         step_smooth_s=step_smooth(args.step_smooth),
         camera=_camera(args.camera),
         **({"seed_base": args.seed_base} if args.seed_base is not None else {}),
@@ -70,7 +72,8 @@ def cmd_validate(args) -> int:
 
     scale = check_track_scale(args.track_scale)
     try:
-        res = validate(args.model, recs, vo=not args.no_vo, progress=progress, track_scale=scale)
+        kw = {"track_scale": scale, "track_direction": args.track_direction}
+        res = validate(args.model, recs, vo=not args.no_vo, progress=progress, **kw)
     except ValueError as e:
         raise AbotEdgeError(f"validate: {e}") from None
     res["markdown"] = markdown(res)
@@ -78,6 +81,7 @@ def cmd_validate(args) -> int:
     return _emit(res, args.out)
 
 
+TRACK_DIRECTION_HELP = "the direction the track correction holds each step to (run --track-direction; default model)"
 TRACK_SCALE_HELP = "the KLT tracks at up to N times the model input's resolution (run --track-scale; default 1)"
 
 
@@ -241,6 +245,7 @@ def add_commands(sub) -> None:
         "--track-refine", default=None, choices=(*TRACK_MODES, "off"), help="the SDK's KLT track refinement"
     )
     ho.add_argument("--track-scale", type=int, default=1, metavar="N", help=TRACK_SCALE_HELP)
+    ho.add_argument("--track-direction", default="model", choices=DIRECTIONS, help=TRACK_DIRECTION_HELP)
     ho.add_argument("--step-smooth", type=float, default=None, help=STEP_SMOOTH_HELP + " (default off)")
     ho.add_argument(
         "--sequences",
@@ -326,6 +331,9 @@ def add_commands(sub) -> None:
     )
     va.add_argument("--no-vo", action="store_true", help="skip the classical VO baseline")
     va.add_argument("--track-scale", type=int, default=1, metavar="N", help="the pipeline's " + TRACK_SCALE_HELP)
+    va.add_argument(
+        "--track-direction", default="model", choices=DIRECTIONS, help="the pipeline's " + TRACK_DIRECTION_HELP
+    )
     va.add_argument("--out", default=None, help="write the JSON report here too")
     va.set_defaults(fn=cmd_validate)
 

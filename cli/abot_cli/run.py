@@ -13,6 +13,7 @@ from pathlib import Path
 
 from abot_edge.errors import AbotEdgeError, InputError
 from abot_edge.stepfilter import DEFAULT_TAU_S as DEFAULT_STEP_SMOOTH_S
+from abot_edge.tracks import DIRECTIONS
 from abot_edge.tracks import MODES as TRACK_MODES
 
 from .common import (
@@ -506,7 +507,7 @@ def add_commands(sub) -> None:
     r.add_argument(
         "--track-direction",
         default="model",
-        choices=("model", "tracks"),
+        choices=DIRECTIONS,
         help="the direction the track correction holds each step to: the model's own (default) or, where the "
         "tracks' parallax measures one that fits them clearly better, the tracks' (better on real handheld and "
         "fast footage, worse on the simulator's drives: docs/evaluation.md)",

@@ -203,6 +203,7 @@ def evaluate_sequence(
     step_smooth_s: float | None = None,
     fov_deg: float = 70.0,
     track_scale: int = 1,
+    track_direction: str = "model",
 ) -> dict:
     """One held-out sequence (``fps``: the camera's rate; the published
     table is at 15; ``width``, ``height``, ``fov_deg``: the simulated camera,
@@ -225,7 +226,7 @@ def evaluate_sequence(
         pose_only=not recon_every,
         dense_every=max(1, recon_every),
         refiner=refiner,
-        track_refine=track_setting(track_refine, track_scale),
+        track_refine=track_setting(track_refine, track_scale, track_direction),
         step_smooth_s=step_smooth_s,
     ) as rec:
         T_est = []
@@ -301,6 +302,7 @@ def heldout_table(
     step_smooth_s: float | None = None,
     camera: tuple[int, int, float] | None = None,
     track_scale: int = 1,
+    track_direction: str = "model",
 ) -> dict:
     """Sequence ``k``'s seed ``s`` is ``seed_base + 100 k + s``; the published
     table is the default ``sequences`` from ``HELDOUT_SEED_BASE``. ``camera``:
@@ -326,6 +328,7 @@ def heldout_table(
                     track_refine=track_refine,
                     step_smooth_s=step_smooth_s,
                     track_scale=track_scale,
+                    track_direction=track_direction,
                     **({"width": camera[0], "height": camera[1], "fov_deg": camera[2]} if camera else {}),
                 )
             )
@@ -357,6 +360,7 @@ def heldout_table(
         "refiner": refiner,
         "track_refine": track_refine,
         "track_scale": track_scale if track_refine else None,
+        "track_direction": track_direction if track_refine else None,
         "step_smooth_s": step_smooth_s,
         "seed_base": seed_base,
         "camera": list(camera) if camera else None,

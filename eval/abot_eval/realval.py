@@ -27,9 +27,9 @@ KEEP = ("ate_rmse", "rpe_t", "rpe_r", "scale")
 METHODS = ("model", "pipeline", "constant_velocity", "classical_vo")
 
 
-def _stream(model_dir, images, t, pipeline: bool, track_scale: int = 1) -> np.ndarray:
+def _stream(model_dir, images, t, pipeline: bool, track_scale: int = 1, track_direction: str = "model") -> np.ndarray:
     if pipeline:
-        kw = {"track_refine": track_setting("direction", track_scale), "step_smooth_s": "auto"}
+        kw = {"track_refine": track_setting("direction", track_scale, track_direction), "step_smooth_s": "auto"}
     else:
         kw = {"track_refine": None}
     with StreamingReconstructor(model_dir, pose_only=not pipeline, **kw) as rec:
@@ -46,7 +46,14 @@ def wander(T: np.ndarray) -> dict:
     }
 
 
-def validate_recording(model_dir, spec: str, name: str | None = None, vo: bool = True, track_scale: int = 1) -> dict:
+def validate_recording(
+    model_dir,
+    spec: str,
+    name: str | None = None,
+    vo: bool = True,
+    track_scale: int = 1,
+    track_direction: str = "model",
+) -> dict:
     """One recording ``DIR[@A:B]``: every method's Sim(3) ATE / RPE_t / RPE_r
     (gap 1) and scale, or for a still camera how far each wanders."""
     seq = open_layout(spec)
@@ -65,7 +72,10 @@ def validate_recording(model_dir, spec: str, name: str | None = None, vo: bool =
     imgs = [im for _, im in images]
     t = seq.t_ns[idx] * 1e-9
     T_gt = seq.poses[idx]
-    est = {"model": _stream(model_dir, imgs, t, False), "pipeline": _stream(model_dir, imgs, t, True, track_scale)}
+    est = {
+        "model": _stream(model_dir, imgs, t, False),
+        "pipeline": _stream(model_dir, imgs, t, True, track_scale, track_direction),
+    }
     est["constant_velocity"] = constant_velocity(T_gt)
     if vo:
         est["classical_vo"] = classical_vo(imgs, seq.K_px)
@@ -96,17 +106,29 @@ def validate_recording(model_dir, spec: str, name: str | None = None, vo: bool =
 
 
 def validate(
-    model_dir, recordings: list[tuple[str, str]], vo: bool = True, progress=None, track_scale: int = 1
+    model_dir,
+    recordings: list[tuple[str, str]],
+    vo: bool = True,
+    progress=None,
+    track_scale: int = 1,
+    track_direction: str = "model",
 ) -> dict:
     """Every ``(name, spec)`` recording; ``targets`` says which of the
-    project's bars each moving recording meets. ``track_scale``: the
-    pipeline's ``TrackConfig.max_scale``."""
+    project's bars each moving recording meets. ``track_scale``,
+    ``track_direction``: the pipeline's ``TrackConfig.max_scale`` and
+    ``TrackConfig.direction``."""
     rows = []
     for name, spec in recordings:
-        rows.append(validate_recording(model_dir, spec, name, vo, track_scale))
+        rows.append(validate_recording(model_dir, spec, name, vo, track_scale, track_direction))
         if progress is not None:
             progress(rows[-1])
-    return {"model_dir": str(model_dir), "recordings": rows, "targets": targets(rows)}
+    return {
+        "model_dir": str(model_dir),
+        "track_scale": track_scale,
+        "track_direction": track_direction,
+        "recordings": rows,
+        "targets": targets(rows),
+    }
 
 
 def targets(rows: list[dict]) -> dict:

@@ -104,8 +104,9 @@ class TrackConfig:
     docstring) the tracks' essential matrix's where their parallax after its
     rotation is at least ``direction_parallax_px`` (median) and its
     direction is more than ``direction_min_deg`` from the model's and fits
-    the tracks at least twice as well (Sampson distance), at the model's
-    step length. Better on every real recording measured, worse in the
+    the tracks at least twice as well (Sampson distance), and a homography
+    explains fewer than ``direction_homography_max`` as many tracks (not a
+    plane), at the model's step length. Better on every real recording measured, worse in the
     simulator (docs/evaluation.md): not the default."""
 
     mode: str = "direction"
@@ -132,6 +133,7 @@ class TrackConfig:
     direction: str = "model"
     direction_parallax_px: float = 1.5
     direction_min_deg: float = 30.0
+    direction_homography_max: float = 0.8
     max_scale: int = 1
 
     def __post_init__(self):
@@ -242,6 +244,11 @@ def _tracks_direction(a: np.ndarray, b: np.ndarray, K: np.ndarray, d_model: np.n
         return None
     f = K[0, 0]
     if _sampson_px2(_skew(-R @ d_model) @ R, x1, x2, f) <= 4.0 * max(_sampson_px2(_skew(t) @ R, x1, x2, f), 0.05**2):
+        return None
+    # a homography that explains nearly as many tracks (a plane: the ground, a
+    # wall) leaves the essential matrix's translation ambiguous
+    _, mh = cv2.findHomography(a, b, cv2.RANSAC, 1.0)
+    if mh is not None and mh.sum() >= cfg.direction_homography_max * n:
         return None
     return d
 

@@ -38,6 +38,28 @@ def test_validate_scores_moving_and_still_recordings(tiny_package, recordings, t
     assert st["still"] and st["gt_spread_m"] == 0.0 and "moved" in st["pipeline"]
     assert set(rep["targets"]["mov"]) >= {"model_beats_cv_rpe_t", "pipeline_beats_vo_ate", "scale_within_0.67_1.5"}
     assert rep["targets"]["still"]["pipeline_still_under_2cm"] == (st["pipeline"]["moved"]["max_m"] < 0.02)
+    assert rep["track_direction"] == "model"
+    # the tracks' own direction for the pipeline, on every 2nd frame of the recording
+    assert (
+        main(
+            [
+                "validate",
+                "--model",
+                str(tiny_package),
+                "--recording",
+                f"mov={moving}@0:10:2",
+                "--no-vo",
+                "--track-direction",
+                "tracks",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
+    rep = json.loads(out.read_text())
+    assert rep["track_direction"] == "tracks" and rep["recordings"][0]["frames"] == 5
+    assert np.isfinite(rep["recordings"][0]["pipeline"]["ate_rmse"])
     assert "| mov (10 frames) |" in capsys.readouterr().err
 
 

@@ -326,6 +326,10 @@ def test_heldout_cli_takes_sequences_and_a_seed_base(tiny_package, tmp_path, cap
     assert main(argv2) == 0
     res = json.loads(out.read_text())
     assert res["camera"] == [124, 38, 81.0]
+    argv3 = ["heldout", "--model", str(tiny_package), "--frames", "4", "--no-vo", "--track-refine", "direction"]
+    assert main([*argv3, "--track-direction", "tracks", "--sequences", "room:handheld", "--out", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert res["track_direction"] == "tracks" and "track_direction_from_tracks" in res["rows"][0]
     assert main([*argv, "--camera", "wide"]) == 2
     assert "WIDTHxHEIGHT@HFOV_DEG" in capsys.readouterr().err
 
