@@ -215,6 +215,14 @@ def _sampson_px2(E: np.ndarray, x1: np.ndarray, x2: np.ndarray, f: float) -> flo
     return float(np.median(num / np.maximum(den, 1e-18))) * f * f
 
 
+def rotation_parallax_px(a: np.ndarray, b: np.ndarray, K: np.ndarray, R: np.ndarray) -> float:
+    """Median distance (px) between the tracks' ends ``b`` and where the
+    rotation ``R`` alone (``X_cur = R X_prev``) takes their starts ``a``: the
+    image motion that only a translation can make."""
+    rot = np.c_[a, np.ones(len(a))] @ (K @ R @ np.linalg.inv(K)).T  # homogeneous pixels
+    return float(np.median(np.linalg.norm(rot[:, :2] / rot[:, 2:] - b, axis=1)))
+
+
 def _tracks_direction(a: np.ndarray, b: np.ndarray, K: np.ndarray, d_model: np.ndarray, cfg) -> np.ndarray | None:
     """The camera's motion direction (unit, previous camera) from the tracks'
     essential matrix where it is measured and the model's ``d_model`` is not
@@ -233,11 +241,10 @@ def _tracks_direction(a: np.ndarray, b: np.ndarray, K: np.ndarray, d_model: np.n
     inl = m.ravel() > 0
     if n < 0.6 * len(a):
         return None
+    if rotation_parallax_px(a[inl], b[inl], K, R) < cfg.direction_parallax_px:
+        return None
     Ki = np.linalg.inv(K)
     x1, x2 = np.c_[a[inl], np.ones(n)] @ Ki.T, np.c_[b[inl], np.ones(n)] @ Ki.T
-    rot = x1 @ (K @ R @ Ki).T  # where the rotation alone takes them (homogeneous pixels)
-    if np.median(np.linalg.norm(rot[:, :2] / rot[:, 2:] - b[inl], axis=1)) < cfg.direction_parallax_px:
-        return None
     t = t.ravel() / np.linalg.norm(t)  # X_cur = R X_prev + t
     d = -R.T @ t  # the camera's motion in the previous frame
     if np.degrees(np.arccos(np.clip(d @ d_model, -1.0, 1.0))) <= cfg.direction_min_deg:

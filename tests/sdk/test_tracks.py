@@ -98,8 +98,8 @@ def test_a_wide_baseline_the_model_turned_wrong_is_solved_from_the_tracks_pnp(sc
     assert info["anchored"] == 0 and np.array_equal(T, T_off)
 
 
-def _synthetic_tracks(step_dir, n=300, noise_px=0.1, seed=0):
-    """Points 2-6 m ahead seen from two cameras 0.15 m apart along
+def _synthetic_tracks(step_dir, n=300, noise_px=0.1, seed=0, step_m=0.15):
+    """Points 2-6 m ahead seen from two cameras ``step_m`` apart along
     ``step_dir`` (previous camera's frame) with a 2-deg turn: the tracks of a
     224x126 camera at focal 160, the truth ``T_prev_cur`` and ``K``."""
     rng = np.random.default_rng(seed)
@@ -107,7 +107,7 @@ def _synthetic_tracks(step_dir, n=300, noise_px=0.1, seed=0):
     uv = rng.uniform([5, 5], [219, 121], (n, 2))
     z = rng.uniform(2.0, 6.0, n)
     X = np.c_[(uv - K[:2, 2]) / 160.0 * z[:, None], z]
-    true = make_T(so3_exp(np.radians([0.5, 2.0, 0.3])), 0.15 * np.asarray(step_dir) / np.linalg.norm(step_dir))
+    true = make_T(so3_exp(np.radians([0.5, 2.0, 0.3])), step_m * np.asarray(step_dir) / np.linalg.norm(step_dir))
     Xc = (X - true[:3, 3]) @ true[:3, :3]  # in the current camera
     uv1 = Xc[:, :2] / Xc[:, 2:] * 160.0 + K[:2, 2] + rng.normal(0, noise_px, (n, 2))
     return uv, uv1, true, K
@@ -134,6 +134,21 @@ def test_the_tracks_direction_replaces_a_model_direction_they_contradict():
     a, b, _, K = _synthetic_tracks([1.0, 0.0, 0.0])
     b = a + (b - a) * 0.0 + (b - a).mean(0)  # one shift for all: no parallax to measure
     assert _tracks_direction(a, b, K, np.array([0.0, 0.0, 1.0]), cfg) is None
+    # a turn on the spot with a hair of translation: under direction_parallax_px
+    a, b, true, K = _synthetic_tracks([1.0, 0.0, 0.0], noise_px=0.02, step_m=0.004)
+    assert _tracks_direction(a, b, K, np.array([0.0, 0.0, 1.0]), cfg) is None
+
+
+def test_the_parallax_is_what_the_rotation_does_not_explain():
+    """The rotation's own image motion counts for nothing; a sideways step of
+    0.15 m at 2-6 m and focal 160 moves the tracks ~6 px (160 x 0.15 / 4)."""
+    from abot_edge.tracks import rotation_parallax_px
+
+    for step_m, lo, hi in ((0.0, 0.0, 0.05), (0.15, 4.0, 9.0)):
+        a, b, true, K = _synthetic_tracks([1.0, 0.0, 0.0], noise_px=0.0, step_m=step_m)
+        R_cur_prev = true[:3, :3].T  # X_cur = R X_prev + t
+        assert lo <= rotation_parallax_px(a, b, K, R_cur_prev) <= hi
+        assert rotation_parallax_px(a, b, K, np.eye(3)) > 5.0  # the 2-deg turn itself is ~6 px
     with pytest.raises(ValueError, match="direction"):
         TrackConfig(direction="imu")
 
