@@ -278,10 +278,31 @@ def run_stream(
                 "unreliable here; to map them anyway, lower --conf (e.g. --conf 0.01)"
             )
             print(f"abot-edge: warning: {summary['warning']}", file=sys.stderr)
+        if rec.track_cfg is not None:
+            wide = wide_baseline_warning(rec.stats["track_anchored"], traj.n, rec.track_cfg.direction)
+            if wide:
+                summary["track_warning"] = wide
+                print(f"abot-edge: warning: {wide}", file=sys.stderr)
         tmp = out / "summary.json.tmp"
         tmp.write_text(json.dumps(summary, indent=2) + "\n")
         tmp.replace(out / "summary.json")
     return summary
+
+
+WIDE_BASELINE_SHARE = 0.2  # more of a run's frames than this solved from the tracks' PnP: say so
+
+
+def wide_baseline_warning(anchored: int, frames: int, direction: str) -> str | None:
+    """``run``'s word on a recording whose frames were often too far apart
+    for the model's pose (the PnP anchor took over on more than
+    ``WIDE_BASELINE_SHARE`` of at least 10 frames), else None."""
+    if frames < 10 or anchored <= WIDE_BASELINE_SHARE * frames:
+        return None
+    hint = "" if direction == "tracks" else "; for handheld, scanning or keyframe footage try --track-direction tracks"
+    return (
+        f"{anchored} of {frames} frames were wide baselines (the model's pose missed most tracks and the step was "
+        f"solved from the tracks' PnP): feed consecutive frames if you can{hint} (docs/evaluation.md)"
+    )
 
 
 def _results(rec, source, stride: int, ahead: bool, max_frames: int | None):

@@ -361,3 +361,14 @@ def test_a_frames_writes_finish_before_a_signal_even_with_worker_threads():
     finally:
         stop.set()
         signal.signal(signal.SIGTERM, before)
+
+
+def test_a_run_of_wide_baselines_is_told_what_to_do():
+    """More than a fifth of at least 10 frames solved from the tracks' PnP
+    gives a warning that names the option (unless it is on already)."""
+    from abot_cli.run import wide_baseline_warning
+
+    assert wide_baseline_warning(2, 10, "model") is None and wide_baseline_warning(5, 9, "model") is None
+    w = wide_baseline_warning(19, 63, "model")
+    assert w.startswith("19 of 63 frames were wide baselines") and "--track-direction tracks" in w
+    assert "--track-direction" not in wide_baseline_warning(19, 63, "tracks")
