@@ -120,10 +120,9 @@ class PosedLayout(FrameSource):
 
     # selection --------------------------------------------------------------
     def select(self, a: int | None, b: int | None, step: int | None = None) -> PosedLayout:
+        sel = f"{'' if a is None else a}:{'' if b is None else b}" + ("" if step is None else f":{step}")
         if step is not None and step < 1:
-            raise SourceError(
-                f"{str(self.root)!r}@{a}:{b}:{step}: the step must be a whole number >= 1 (time runs forward)"
-            )
+            raise SourceError(f"{str(self.root)!r}@{sel}: the step must be a whole number >= 1 (time runs forward)")
         sl = slice(a, b, step)
         self.images = self.images[sl]
         self.t_ns = self.t_ns[sl]
@@ -132,7 +131,6 @@ class PosedLayout(FrameSource):
         if self.depths is not None:
             self.depths = self.depths[sl]
         if not self.images:
-            sel = f"{a if a is not None else ''}:{b if b is not None else ''}" + (f":{step}" if step else "")
             raise SourceError(f"{str(self.root)!r}@{sel} selects no frames (the layout has fewer)")
         return self
 

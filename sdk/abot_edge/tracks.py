@@ -362,10 +362,6 @@ def refine_step(
         s2 = (cfg.depth_rel * z) ** 2  # [N] the depth's variance
         return uv, J, jz, s2 / (cfg.sigma_px**2 + s2 * (jz * jz).sum(1))
 
-    def mahalanobis2(uv, jz, kappa):
-        r = uv - b
-        return ((r * r).sum(1) - kappa * (jz * r).sum(1) ** 2) / cfg.sigma_px**2  # [N]
-
     uv, J, jz, kappa = at(x_m)
     # agreement in plain pixels: the depth-discounted residual forgives a
     # wrong rotation along the epipolar lines, where depth_rel 8 explains
@@ -395,7 +391,7 @@ def refine_step(
             uv, J = project(x)
         r = uv - b  # [N, 2]
         jr = (jz * r).sum(1)  # [N]
-        m2 = mahalanobis2(uv, jz, kappa)  # [N] squared Mahalanobis residual
+        m2 = ((r * r).sum(1) - kappa * jr**2) / cfg.sigma_px**2  # [N] squared Mahalanobis residual
         if keep is None:
             keep = m2 < (4 * cfg.gate) ** 2  # mistracks, judged at the start (the model's pose or the anchor)
             if keep.sum() < cfg.min_tracks:
