@@ -73,7 +73,7 @@ def check_track_scale(scale: int) -> int:
     return scale
 
 
-def track_mode(mode: str | None, scale: int = 1, direction: str = "model"):
+def track_mode(mode: str | None, scale: int = 1, direction: str = "tracks"):
     """``--track-refine``, ``--track-scale`` and ``--track-direction`` -> the
     reconstructor's ``track_refine`` (``abot_edge.tracks.track_setting``;
     None for off)."""

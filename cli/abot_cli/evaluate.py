@@ -81,7 +81,7 @@ def cmd_validate(args) -> int:
     return _emit(res, args.out)
 
 
-TRACK_DIRECTION_HELP = "the direction the track correction holds each step to (run --track-direction; default model)"
+TRACK_DIRECTION_HELP = "the direction the track correction holds each step to (run --track-direction; default tracks)"
 TRACK_SCALE_HELP = "the KLT tracks at up to N times the model input's resolution (run --track-scale; default 1)"
 
 
@@ -119,7 +119,12 @@ def cmd_bench(args) -> int:
     if args.pipeline:
         return _emit(
             run_pipeline_bench(
-                args.model, frames=args.frames, provider=args.provider, threads=args.threads, lookahead=args.lookahead
+                args.model,
+                frames=args.frames,
+                provider=args.provider,
+                threads=args.threads,
+                lookahead=args.lookahead,
+                track_direction=args.track_direction,
             ),
             args.out,
         )
@@ -245,7 +250,7 @@ def add_commands(sub) -> None:
         "--track-refine", default=None, choices=(*TRACK_MODES, "off"), help="the SDK's KLT track refinement"
     )
     ho.add_argument("--track-scale", type=int, default=1, metavar="N", help=TRACK_SCALE_HELP)
-    ho.add_argument("--track-direction", default="model", choices=DIRECTIONS, help=TRACK_DIRECTION_HELP)
+    ho.add_argument("--track-direction", default="tracks", choices=DIRECTIONS, help=TRACK_DIRECTION_HELP)
     ho.add_argument("--step-smooth", type=float, default=None, help=STEP_SMOOTH_HELP + " (default off)")
     ho.add_argument(
         "--sequences",
@@ -291,6 +296,9 @@ def add_commands(sub) -> None:
     b.add_argument("--checkpoint", default=None, help="the package's source checkpoint (for the torch baselines)")
     b.add_argument("--heap", action="store_true", help="also track the Python heap (tracemalloc; slower)")
     b.add_argument("--track-refine", default=None, choices=(*TRACK_MODES, "off"))
+    b.add_argument(
+        "--track-direction", default="tracks", choices=DIRECTIONS, help="with --pipeline, " + TRACK_DIRECTION_HELP
+    )
     b.add_argument("--out", default=None, help="also write the JSON here")
     b.set_defaults(fn=cmd_bench)
 
@@ -330,9 +338,9 @@ def add_commands(sub) -> None:
         "repeatable)",
     )
     va.add_argument("--no-vo", action="store_true", help="skip the classical VO baseline")
-    va.add_argument("--track-scale", type=int, default=1, metavar="N", help="the pipeline's " + TRACK_SCALE_HELP)
+    va.add_argument("--track-scale", type=int, default=1, metavar="N", help="in the pipeline, " + TRACK_SCALE_HELP)
     va.add_argument(
-        "--track-direction", default="model", choices=DIRECTIONS, help="the pipeline's " + TRACK_DIRECTION_HELP
+        "--track-direction", default="tracks", choices=DIRECTIONS, help="in the pipeline, " + TRACK_DIRECTION_HELP
     )
     va.add_argument("--out", default=None, help="write the JSON report here too")
     va.set_defaults(fn=cmd_validate)

@@ -69,7 +69,7 @@ def run_stream(
     dense_every: int = 1,
     track_refine: str | None = "direction",
     track_scale: int = 1,
-    track_direction: str = "model",
+    track_direction: str = "tracks",
     step_smooth: float | None = None,
     max_frames: int | None = None,
     stride: int = 1,
@@ -527,11 +527,11 @@ def add_commands(sub) -> None:
     )
     r.add_argument(
         "--track-direction",
-        default="model",
+        default="tracks",
         choices=DIRECTIONS,
-        help="the direction the track correction holds each step to: the model's own (default) or, where the "
-        "tracks' parallax measures one that fits them clearly better, the tracks' (better on real handheld and "
-        "fast footage, worse on the simulator's drives: docs/evaluation.md)",
+        help="the direction the track correction holds each step to: the tracks' where their parallax measures "
+        "one that fits them clearly better than the model's (default: better on real wide-baseline footage, the "
+        "same on consecutive frames) or always the model's own (docs/evaluation.md)",
     )
     r.add_argument(
         "--step-smooth",

@@ -186,6 +186,7 @@ def run_pipeline_bench(
     out_dir=None,
     fps_in: float = 30.0,
     lookahead: bool = False,
+    track_direction: str = "tracks",
 ) -> dict:
     """``run``'s pipeline as a user runs it, source decoding excluded: the
     frames are made beforehand at the camera's size (640x480, fitted by the
@@ -198,18 +199,20 @@ def run_pipeline_bench(
     the insert runs beside the next step), ``writers``). ``lookahead``: the
     frames go through ``StreamingReconstructor.stream`` (``step`` then is the
     wait for each result), at ``reconstructor.lookahead_threads`` unless
-    ``threads`` says otherwise."""
+    ``threads`` says otherwise. ``track_direction``: ``run --track-direction``."""
     import tempfile
     from pathlib import Path
 
     from abot_edge.mapping import MapInserter, VoxelMap
+    from abot_edge.tracks import track_setting
     from abot_edge.writers import TrajectoryWriter
 
+    tracks = track_setting("direction", direction=track_direction)
     rec = StreamingReconstructor(
         model_dir,
         provider=provider,
-        threads=lookahead_threads(False, "direction", threads) if lookahead else threads,
-        track_refine="direction",
+        threads=lookahead_threads(False, tracks, threads) if lookahead else threads,
+        track_refine=tracks,
         step_smooth_s="auto",
     )
     vmap = VoxelMap(conf_threshold=rec.package.map_conf)
@@ -252,7 +255,11 @@ def run_pipeline_bench(
         "provider": provider,
         "frames": frames,
         "camera_size": [480, 640],
-        "pipeline": {"track_refine": "direction", "step_smooth_s": rec.step_filter.tau_s if rec.step_filter else None},
+        "pipeline": {
+            "track_refine": "direction",
+            "track_direction": rec.track_cfg.direction,
+            "step_smooth_s": rec.step_filter.tau_s if rec.step_filter else None,
+        },
         "feed": "stream (lookahead)" if lookahead else "step",
         "session_threads": rec.rc.threads,
         "pipeline_fps": frames / elapsed,

@@ -203,7 +203,7 @@ def evaluate_sequence(
     step_smooth_s: float | None = None,
     fov_deg: float = 70.0,
     track_scale: int = 1,
-    track_direction: str = "model",
+    track_direction: str = "tracks",
 ) -> dict:
     """One held-out sequence (``fps``: the camera's rate; the published
     table is at 15; ``width``, ``height``, ``fov_deg``: the simulated camera,
@@ -302,7 +302,7 @@ def heldout_table(
     step_smooth_s: float | None = None,
     camera: tuple[int, int, float] | None = None,
     track_scale: int = 1,
-    track_direction: str = "model",
+    track_direction: str = "tracks",
 ) -> dict:
     """Sequence ``k``'s seed ``s`` is ``seed_base + 100 k + s``; the published
     table is the default ``sequences`` from ``HELDOUT_SEED_BASE``. ``camera``:

@@ -27,7 +27,7 @@ KEEP = ("ate_rmse", "rpe_t", "rpe_r", "scale")
 METHODS = ("model", "pipeline", "constant_velocity", "classical_vo")
 
 
-def _stream(model_dir, images, t, pipeline: bool, track_scale: int = 1, track_direction: str = "model") -> np.ndarray:
+def _stream(model_dir, images, t, pipeline: bool, track_scale: int = 1, track_direction: str = "tracks") -> np.ndarray:
     if pipeline:
         kw = {"track_refine": track_setting("direction", track_scale, track_direction), "step_smooth_s": "auto"}
     else:
@@ -52,7 +52,7 @@ def validate_recording(
     name: str | None = None,
     vo: bool = True,
     track_scale: int = 1,
-    track_direction: str = "model",
+    track_direction: str = "tracks",
 ) -> dict:
     """One recording ``DIR[@A:B]``: every method's Sim(3) ATE / RPE_t / RPE_r
     (gap 1) and scale, or for a still camera how far each wanders."""
@@ -111,7 +111,7 @@ def validate(
     vo: bool = True,
     progress=None,
     track_scale: int = 1,
-    track_direction: str = "model",
+    track_direction: str = "tracks",
 ) -> dict:
     """Every ``(name, spec)`` recording; ``targets`` says which of the
     project's bars each moving recording meets. ``track_scale``,

@@ -51,10 +51,14 @@ direction held by the tight prior across it bends the rotation: on
 TartanAir the refined rotation was 2.1 deg off (median) with the model's
 direction and 0.5 with the true one. Where the tracks show enough parallax
 for their own essential matrix to fix a direction, and that direction is
-far from the model's and explains the tracks clearly better, it can replace
-the model's in the prior (``TrackConfig.direction = "tracks"``, the model's
-step length kept; not the default: the simulator's drives and walks, where
-the model's direction is right, get worse). numpy + OpenCV only.
+far from the model's and explains the tracks clearly better than the
+model's does at any rotation, it replaces the model's in the prior
+(``TrackConfig.direction``, default ``"tracks"``; the model's step length
+kept). Judged at the essential matrix's own rotation the model's direction
+lost to a yaw taken for a sideways step on the simulator's street drives;
+at the rotation that suits it best it does not, and the consecutive
+15-fps sequences, where the model's direction is right, never switch
+(docs/evaluation.md). numpy + OpenCV only.
 """
 
 from __future__ import annotations
@@ -66,7 +70,7 @@ import numpy as np
 from .se3 import inv_T
 
 MODES = ("rotation", "direction", "full")
-DIRECTIONS = ("model", "tracks")
+DIRECTIONS = ("tracks", "model")
 
 
 @dataclass(frozen=True)
@@ -100,14 +104,17 @@ class TrackConfig:
     ``min_tracks`` and 1.5x the tracks the model's pose kept; 0 turns it off.
 
     ``direction``: the direction the prior holds the translation to:
-    ``"model"`` (the default) the model's own; ``"tracks"`` (see the module
-    docstring) the tracks' essential matrix's where their parallax after its
-    rotation is at least ``direction_parallax_px`` (median) and its
-    direction is more than ``direction_min_deg`` from the model's and fits
-    the tracks at least twice as well (Sampson distance), and a homography
-    explains fewer than ``direction_homography_max`` as many tracks (not a
-    plane), at the model's step length. Better on every real recording measured, worse in the
-    simulator (docs/evaluation.md): not the default."""
+    ``"tracks"`` (the default; see the module docstring) the tracks'
+    essential matrix's where their parallax after its rotation is at least
+    ``direction_parallax_px`` (median) and its direction is more than
+    ``direction_min_deg`` from the model's and fits the tracks at least
+    twice as well (Sampson distance) as the model's at the rotation that
+    suits the model's best, and a homography explains fewer than
+    ``direction_homography_max`` as many tracks (not a plane), at the
+    model's step length, else the model's; ``"model"`` always the model's
+    own. Better on every real wide-baseline recording measured, the same on
+    consecutive frames and on the simulator's 15-fps sequences
+    (docs/evaluation.md)."""
 
     mode: str = "direction"
     max_corners: int = 400
@@ -130,7 +137,7 @@ class TrackConfig:
     still_px: float = 0.1
     anchor_below: float = 0.5
     anchor_px: float = 2.0
-    direction: str = "model"
+    direction: str = "tracks"
     direction_parallax_px: float = 1.5
     direction_min_deg: float = 30.0
     direction_homography_max: float = 0.8
@@ -154,13 +161,13 @@ class TrackConfig:
         return asdict(self)
 
 
-def track_setting(mode: str | None, max_scale: int = 1, direction: str = "model") -> str | TrackConfig | None:
+def track_setting(mode: str | None, max_scale: int = 1, direction: str = "tracks") -> str | TrackConfig | None:
     """The reconstructor's ``track_refine`` for a mode (None / "off": no
     tracks), a track resolution (``TrackConfig.max_scale``) and the prior's
     direction (``TrackConfig.direction``)."""
     if mode in (None, "off"):
         return None
-    if (max_scale, direction) == (1, "model"):
+    if (max_scale, direction) == (1, "tracks"):
         return mode
     return TrackConfig(mode, max_scale=max_scale, direction=direction)
 
@@ -209,10 +216,48 @@ def _skew(v: np.ndarray) -> np.ndarray:
 def _sampson_px2(E: np.ndarray, x1: np.ndarray, x2: np.ndarray, f: float) -> float:
     """Median Sampson distance (px^2 at focal ``f``) of normalised homogeneous
     ``x1 -> x2`` under ``x2^T E x1 = 0``."""
+    return float(np.median(_sampson_signed(E, x1, x2) ** 2)) * f * f
+
+
+def _sampson_signed(E: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
+    """Signed Sampson distances (normalised units) of ``x1 -> x2`` under ``E``."""
     Ex1, Etx2 = x1 @ E.T, x2 @ E
-    num = np.sum(x2 * Ex1, 1) ** 2
     den = Ex1[:, 0] ** 2 + Ex1[:, 1] ** 2 + Etx2[:, 0] ** 2 + Etx2[:, 1] ** 2
-    return float(np.median(num / np.maximum(den, 1e-18))) * f * f
+    return np.sum(x2 * Ex1, 1) / np.sqrt(np.maximum(den, 1e-18))
+
+
+def direction_fit_px2(
+    x1: np.ndarray, x2: np.ndarray, d: np.ndarray, starts: list[np.ndarray], f: float, enough: float = 0.0
+) -> float:
+    """How well the motion direction ``d`` (unit, previous camera) explains
+    the normalised tracks ``x1 -> x2`` with the rotation that suits it best:
+    the median Sampson distance (px^2 at focal ``f``) after a few
+    Gauss-Newton steps on the rotation (``X_cur = R X_prev``) from each of
+    ``starts``, the best of them (the first at or under ``enough`` ends the
+    search). A direction judged at another hypothesis's rotation is judged
+    unfairly: a yaw and a sideways step move distant points alike, so a
+    small rotation error turns a right forward step into a bad fit."""
+    from .se3 import so3_exp
+
+    def res(w, R0):
+        R = so3_exp(w) @ R0
+        return _sampson_signed(_skew(-R @ d) @ R, x1, x2)
+
+    best = np.inf
+    eps = 1e-6
+    for R0 in starts:
+        w = np.zeros(3)
+        for _ in range(8):
+            r = res(w, R0)
+            J = np.stack([(res(w + eps * e, R0) - r) / eps for e in np.eye(3)], 1)  # [N, 3]
+            dw = -np.linalg.lstsq(J, r, rcond=None)[0]
+            w = w + dw
+            if np.abs(dw).max() < 1e-6:  # 0.2 arc seconds
+                break
+        best = min(best, float(np.median(res(w, R0) ** 2)) * f * f)
+        if best <= enough:
+            break
+    return best
 
 
 def rotation_parallax_px(a: np.ndarray, b: np.ndarray, K: np.ndarray, R: np.ndarray) -> float:
@@ -223,10 +268,13 @@ def rotation_parallax_px(a: np.ndarray, b: np.ndarray, K: np.ndarray, R: np.ndar
     return float(np.median(np.linalg.norm(rot[:, :2] / rot[:, 2:] - b, axis=1)))
 
 
-def _tracks_direction(a: np.ndarray, b: np.ndarray, K: np.ndarray, d_model: np.ndarray, cfg) -> np.ndarray | None:
+def _tracks_direction(
+    a: np.ndarray, b: np.ndarray, K: np.ndarray, d_model: np.ndarray, cfg, R_model: np.ndarray | None = None
+) -> np.ndarray | None:
     """The camera's motion direction (unit, previous camera) from the tracks'
     essential matrix where it is measured and the model's ``d_model`` is not
-    (see ``TrackConfig``), else None."""
+    (see ``TrackConfig``), else None. ``R_model``: the model's rotation
+    (``X_cur = R X_prev``), a start for the rotation that suits ``d_model``."""
     import cv2
 
     if len(a) < max(15, cfg.min_tracks):
@@ -250,7 +298,14 @@ def _tracks_direction(a: np.ndarray, b: np.ndarray, K: np.ndarray, d_model: np.n
     if np.degrees(np.arccos(np.clip(d @ d_model, -1.0, 1.0))) <= cfg.direction_min_deg:
         return None
     f = K[0, 0]
-    if _sampson_px2(_skew(-R @ d_model) @ R, x1, x2, f) <= 4.0 * max(_sampson_px2(_skew(t) @ R, x1, x2, f), 0.05**2):
+    fit_e = max(_sampson_px2(_skew(t) @ R, x1, x2, f), 0.05**2)
+    if _sampson_px2(_skew(-R @ d_model) @ R, x1, x2, f) <= 4.0 * fit_e:
+        return None
+    # ... and at the rotation that suits the model's direction best (from
+    # the essential matrix's and the model's own): a yaw the essential matrix
+    # took for a sideways step leaves a right forward step a bad fit at its
+    # rotation (the simulator's street drives at 4 and 15 fps)
+    if direction_fit_px2(x1, x2, d_model, [R] if R_model is None else [R, R_model], f, 4.0 * fit_e) <= 4.0 * fit_e:
         return None
     # a homography that explains nearly as many tracks (a plane: the ground, a
     # wall) leaves the essential matrix's translation ambiguous
@@ -322,7 +377,7 @@ def refine_step(
     T_model = T_prev_cur
     length = np.linalg.norm(T_prev_cur[:3, 3])
     if cfg.direction == "tracks" and length > 1e-12:
-        d = _tracks_direction(a, b, K, T_prev_cur[:3, 3] / length, cfg)
+        d = _tracks_direction(a, b, K, T_prev_cur[:3, 3] / length, cfg, T_prev_cur[:3, :3].T)
         if d is not None:
             T_prev_cur = T_prev_cur.copy()
             T_prev_cur[:3, 3] = d * length

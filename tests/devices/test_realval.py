@@ -38,8 +38,8 @@ def test_validate_scores_moving_and_still_recordings(tiny_package, recordings, t
     assert st["still"] and st["gt_spread_m"] == 0.0 and "moved" in st["pipeline"]
     assert set(rep["targets"]["mov"]) >= {"model_beats_cv_rpe_t", "pipeline_beats_vo_ate", "scale_within_0.67_1.5"}
     assert rep["targets"]["still"]["pipeline_still_under_2cm"] == (st["pipeline"]["moved"]["max_m"] < 0.02)
-    assert rep["track_direction"] == "model"
-    # the tracks' own direction for the pipeline, on every 2nd frame of the recording
+    assert rep["track_direction"] == "tracks"
+    # the model's own direction for the pipeline, on every 2nd frame of the recording
     assert (
         main(
             [
@@ -50,7 +50,7 @@ def test_validate_scores_moving_and_still_recordings(tiny_package, recordings, t
                 f"mov={moving}@0:10:2",
                 "--no-vo",
                 "--track-direction",
-                "tracks",
+                "model",
                 "--out",
                 str(out),
             ]
@@ -58,7 +58,7 @@ def test_validate_scores_moving_and_still_recordings(tiny_package, recordings, t
         == 0
     )
     rep = json.loads(out.read_text())
-    assert rep["track_direction"] == "tracks" and rep["recordings"][0]["frames"] == 5
+    assert rep["track_direction"] == "model" and rep["recordings"][0]["frames"] == 5
     assert np.isfinite(rep["recordings"][0]["pipeline"]["ate_rmse"])
     assert "| mov (10 frames) |" in capsys.readouterr().err
 

@@ -139,6 +139,34 @@ def test_the_tracks_direction_replaces_a_model_direction_they_contradict():
     assert _tracks_direction(a, b, K, np.array([0.0, 0.0, 1.0]), cfg) is None
 
 
+def test_a_direction_is_judged_at_the_rotation_that_suits_it():
+    """A forward step with a 2-deg turn (points 4-40 m ahead, like a street):
+    at a rotation 1.5 deg off in yaw the right direction fits the tracks
+    badly (a yaw and a sideways step move distant points alike), at its own
+    best rotation within the noise; a sideways direction stays a bad fit
+    whatever the rotation (the near points' parallax tells them apart)."""
+    from abot_edge.tracks import _sampson_px2, _skew, direction_fit_px2
+
+    rng = np.random.default_rng(3)
+    K = np.array([[160.0, 0, 111.5], [0, 160.0, 62.5], [0, 0, 1]])
+    uv = rng.uniform([5, 5], [219, 121], (300, 2))
+    z = rng.uniform(4.0, 40.0, 300)
+    X = np.c_[(uv - K[:2, 2]) / 160.0 * z[:, None], z]
+    true = make_T(so3_exp(np.radians([0.3, 2.0, 0.2])), np.array([0.0, 0.0, 1.0]))
+    Xc = (X - true[:3, 3]) @ true[:3, :3]
+    uv1 = Xc[:, :2] / Xc[:, 2:] * 160.0 + K[:2, 2] + rng.normal(0, 0.1, (300, 2))
+    Ki = np.linalg.inv(K)
+    x1, x2 = np.c_[uv, np.ones(300)] @ Ki.T, np.c_[uv1, np.ones(300)] @ Ki.T
+    R_true = true[:3, :3].T  # X_cur = R X_prev + t
+    R_off = so3_exp(np.radians([0.0, 1.5, 0.0])) @ R_true
+    fwd, side = np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0])
+    noise = _sampson_px2(_skew(-R_true @ fwd) @ R_true, x1, x2, 160.0)
+    assert noise < 0.02  # 0.1-px noise: ~0.005 px^2
+    assert _sampson_px2(_skew(-R_off @ fwd) @ R_off, x1, x2, 160.0) > 100 * noise
+    assert direction_fit_px2(x1, x2, fwd, [R_off], 160.0) < 2 * noise
+    assert direction_fit_px2(x1, x2, side, [R_off, R_true], 160.0) > 100 * noise
+
+
 def test_the_parallax_is_what_the_rotation_does_not_explain():
     """The rotation's own image motion counts for nothing; a sideways step of
     0.15 m at 2-6 m and focal 160 moves the tracks ~6 px (160 x 0.15 / 4)."""
