@@ -116,32 +116,20 @@ def _torch_reference(model_dir, checkpoint: str | None) -> tuple[object | None, 
 def cmd_bench(args) -> int:
     from abot_eval.bench import run_bench, run_pipeline_bench
 
+    feed = {"frames": args.frames, "provider": args.provider, "threads": args.threads, "lookahead": args.lookahead}
     if args.pipeline:
-        return _emit(
-            run_pipeline_bench(
-                args.model,
-                frames=args.frames,
-                provider=args.provider,
-                threads=args.threads,
-                lookahead=args.lookahead,
-                track_direction=args.track_direction,
-            ),
-            args.out,
-        )
+        return _emit(run_pipeline_bench(args.model, **feed, track_direction=args.track_direction), args.out)
     reference, torch_note = (None, None) if args.no_torch else _torch_reference(args.model, args.checkpoint)
     res = run_bench(
         args.model,
-        frames=args.frames,
+        **feed,
         pose_only=args.pose_only,
-        provider=args.provider,
-        threads=args.threads,
         warmup=args.warmup,
         torch_frames=args.torch_frames,
         heap=args.heap,
         reference=reference,
         torch_note=torch_note,
         track_refine=track_mode(getattr(args, "track_refine", None)),
-        lookahead=args.lookahead,
     )
     return _emit(res, args.out)
 
