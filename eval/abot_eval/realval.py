@@ -27,13 +27,22 @@ KEEP = ("ate_rmse", "rpe_t", "rpe_r", "scale")
 METHODS = ("model", "pipeline", "constant_velocity", "classical_vo")
 
 
-def _stream(model_dir, images, t, pipeline: bool, track_scale: int = 1, track_direction: str = "tracks") -> np.ndarray:
+TRACK_COUNTS = ("track_fallbacks", "track_anchored", "track_direction_from_tracks")
+
+
+def _stream(
+    model_dir, images, t, pipeline: bool, track_scale: int = 1, track_direction: str = "tracks"
+) -> tuple[np.ndarray, dict]:
+    """The poses ``[N, 4, 4]`` of the model alone or of ``run``'s pipeline,
+    and the pipeline's ``TRACK_COUNTS`` (frames the tracks fell back on, were
+    anchored by PnP, set the direction; empty for the model alone)."""
     if pipeline:
         kw = {"track_refine": track_setting("direction", track_scale, track_direction), "step_smooth_s": "auto"}
     else:
         kw = {"track_refine": None}
     with StreamingReconstructor(model_dir, pose_only=not pipeline, **kw) as rec:
-        return np.stack([rec.step(img, timestamp=float(ti)).T_world_cam for img, ti in zip(images, t, strict=True)])
+        T = np.stack([rec.step(img, timestamp=float(ti)).T_world_cam for img, ti in zip(images, t, strict=True)])
+        return T, ({k: int(rec.stats[k]) for k in TRACK_COUNTS} if pipeline else {})
 
 
 def wander(T: np.ndarray) -> dict:
@@ -72,10 +81,8 @@ def validate_recording(
     imgs = [im for _, im in images]
     t = seq.t_ns[idx] * 1e-9
     T_gt = seq.poses[idx]
-    est = {
-        "model": _stream(model_dir, imgs, t, False),
-        "pipeline": _stream(model_dir, imgs, t, True, track_scale, track_direction),
-    }
+    est = {"model": _stream(model_dir, imgs, t, False)[0]}
+    est["pipeline"], counts = _stream(model_dir, imgs, t, True, track_scale, track_direction)
     est["constant_velocity"] = constant_velocity(T_gt)
     if vo:
         est["classical_vo"] = classical_vo(imgs, seq.K_px)
@@ -88,6 +95,7 @@ def validate_recording(
         "unreadable": skipped,
         "fps": seq.fps,
         "gt_spread_m": wander(T_gt)["max_m"],
+        **counts,
     }
     row["still"] = row["gt_spread_m"] < STILL_SPREAD_M
     for m, T in est.items():

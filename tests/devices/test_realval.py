@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from abot_cli import main
 from abot_edge.package import load_package, metric_check_from
-from abot_eval.realval import targets, wander
+from abot_eval.realval import TRACK_COUNTS, targets, wander
 from test_datasets import write_sevenscenes
 
 
@@ -31,6 +31,8 @@ def test_validate_scores_moving_and_still_recordings(tiny_package, recordings, t
     rep = json.loads(out.read_text())
     mov, st = rep["recordings"]
     assert mov["name"] == "mov" and mov["frames"] == 10 and not mov["still"]
+    # the pipeline's track counts: frames it fell back on, anchored, took the tracks' direction on (of 9 steps)
+    assert all(0 <= mov[k] <= 9 for k in TRACK_COUNTS) and mov["track_fallbacks"] + mov["track_anchored"] <= 9
     for m in ("model", "pipeline", "constant_velocity", "classical_vo"):
         assert np.isfinite(mov[m]["ate_rmse"]) and mov[m]["scale"] > 0
     # constant velocity of a non-constant handheld path is not exact; the scores differ per method
@@ -59,6 +61,7 @@ def test_validate_scores_moving_and_still_recordings(tiny_package, recordings, t
     )
     rep = json.loads(out.read_text())
     assert rep["track_direction"] == "model" and rep["recordings"][0]["frames"] == 5
+    assert rep["recordings"][0]["track_direction_from_tracks"] == 0
     assert np.isfinite(rep["recordings"][0]["pipeline"]["ate_rmse"])
     assert "| mov (10 frames) |" in capsys.readouterr().err
 
