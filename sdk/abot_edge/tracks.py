@@ -67,7 +67,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from .se3 import inv_T
+from .se3 import inv_T, so3_exp
 
 MODES = ("rotation", "direction", "full")
 DIRECTIONS = ("tracks", "model")
@@ -233,11 +233,14 @@ def direction_fit_px2(
     the normalised tracks ``x1 -> x2`` with the rotation that suits it best:
     the median Sampson distance (px^2 at focal ``f``) after a few
     Gauss-Newton steps on the rotation (``X_cur = R X_prev``) from each of
-    ``starts``, the best of them (the first at or under ``enough`` ends the
-    search). A direction judged at another hypothesis's rotation is judged
-    unfairly: a yaw and a sideways step move distant points alike, so a
-    small rotation error turns a right forward step into a bad fit."""
-    from .se3 import so3_exp
+    ``starts``, the best of them, each start's own fit included (the first
+    at or under ``enough`` ends the search). A direction judged at another
+    hypothesis's rotation is judged unfairly: a yaw and a sideways step move
+    distant points alike, so a small rotation error turns a right forward
+    step into a bad fit."""
+
+    def med(r):
+        return float(np.median(r**2)) * f * f
 
     def res(w, R0):
         R = so3_exp(w) @ R0
@@ -247,14 +250,19 @@ def direction_fit_px2(
     eps = 1e-6
     for R0 in starts:
         w = np.zeros(3)
-        for _ in range(8):
-            r = res(w, R0)
+        r = res(w, R0)
+        best = min(best, med(r))
+        if best <= enough:
+            break
+        for it in range(8):
+            if it:
+                r = res(w, R0)
             J = np.stack([(res(w + eps * e, R0) - r) / eps for e in np.eye(3)], 1)  # [N, 3]
             dw = -np.linalg.lstsq(J, r, rcond=None)[0]
             w = w + dw
             if np.abs(dw).max() < 1e-6:  # 0.2 arc seconds
                 break
-        best = min(best, float(np.median(res(w, R0) ** 2)) * f * f)
+        best = min(best, med(res(w, R0)))
         if best <= enough:
             break
     return best
@@ -299,12 +307,10 @@ def _tracks_direction(
         return None
     f = K[0, 0]
     fit_e = max(_sampson_px2(_skew(t) @ R, x1, x2, f), 0.05**2)
-    if _sampson_px2(_skew(-R @ d_model) @ R, x1, x2, f) <= 4.0 * fit_e:
-        return None
-    # ... and at the rotation that suits the model's direction best (from
-    # the essential matrix's and the model's own): a yaw the essential matrix
-    # took for a sideways step leaves a right forward step a bad fit at its
-    # rotation (the simulator's street drives at 4 and 15 fps)
+    # the model's direction at the rotation that suits it best (from the
+    # essential matrix's and the model's own): judged at E's alone, a yaw E
+    # took for a sideways step left a right forward step a bad fit (the
+    # simulator's street drives at 4 and 15 fps)
     if direction_fit_px2(x1, x2, d_model, [R] if R_model is None else [R, R_model], f, 4.0 * fit_e) <= 4.0 * fit_e:
         return None
     # a homography that explains nearly as many tracks (a plane: the ground, a
