@@ -73,13 +73,25 @@ def check_track_scale(scale: int) -> int:
     return scale
 
 
-def track_mode(mode: str | None, scale: int = 1, direction: str = "tracks"):
-    """``--track-refine``, ``--track-scale`` and ``--track-direction`` -> the
-    reconstructor's ``track_refine`` (``abot_edge.tracks.track_setting``;
-    None for off)."""
-    from abot_edge.tracks import track_setting
+def check_track_window(frames: int) -> int:
+    """``--track-window`` as told, or a clear error (before minutes of streaming)."""
+    from abot_edge.tracks import TrackConfig
 
-    return track_setting(mode, check_track_scale(scale), direction)
+    try:
+        TrackConfig(window_frames=frames)
+    except ValueError as e:
+        raise AbotEdgeError(f"--track-window {frames}: {e}") from None
+    return frames
+
+
+def track_mode(mode: str | None, scale: int = 1, direction: str = "tracks", window: int | None = None):
+    """``--track-refine``, ``--track-scale``, ``--track-direction`` and
+    ``--track-window`` -> the reconstructor's ``track_refine``
+    (``abot_edge.tracks.track_setting``; None for off)."""
+    from abot_edge.tracks import WINDOW_FRAMES, track_setting
+
+    window = WINDOW_FRAMES if window is None else check_track_window(window)
+    return track_setting(mode, check_track_scale(scale), direction, window)
 
 
 def step_smooth(v: float | None, default: float | str | None = None) -> float | str | None:

@@ -7,10 +7,10 @@ import sys
 from pathlib import Path
 
 from abot_edge.errors import AbotEdgeError, InputError
-from abot_edge.tracks import DIRECTIONS
+from abot_edge.tracks import DIRECTIONS, WINDOW_FRAMES
 from abot_edge.tracks import MODES as TRACK_MODES
 
-from .common import STEP_SMOOTH_HELP, check_track_scale, step_smooth, track_mode
+from .common import STEP_SMOOTH_HELP, check_track_scale, check_track_window, step_smooth, track_mode
 
 
 def _emit(res: dict, out: str | None) -> int:
@@ -48,6 +48,7 @@ def cmd_heldout(args) -> int:
         track_refine=track_mode(getattr(args, "track_refine", None)),
         track_scale=check_track_scale(args.track_scale),
         track_direction=args.track_direction,
+        track_window=check_track_window(args.track_window),
         step_smooth_s=step_smooth(args.step_smooth),
         camera=_camera(args.camera),
         **({"seed_base": args.seed_base} if args.seed_base is not None else {}),
@@ -73,6 +74,7 @@ def cmd_validate(args) -> int:
     scale = check_track_scale(args.track_scale)
     try:
         kw = {"track_scale": scale, "track_direction": args.track_direction}
+        kw["track_window"] = check_track_window(args.track_window)
         res = validate(args.model, recs, vo=not args.no_vo, progress=progress, **kw)
     except ValueError as e:
         raise AbotEdgeError(f"validate: {e}") from None
@@ -83,6 +85,10 @@ def cmd_validate(args) -> int:
 
 TRACK_DIRECTION_HELP = "the direction the track correction holds each step to (run --track-direction; default tracks)"
 TRACK_SCALE_HELP = "the KLT tracks at up to N times the model input's resolution (run --track-scale; default 1)"
+TRACK_WINDOW_HELP = (
+    f"the tracked corners lifted on the depth they triangulate with the frame N before the previous one (run "
+    f"--track-window; default {WINDOW_FRAMES}; 0: off)"
+)
 
 
 def _sequences(spec: str) -> list[tuple[str, str]]:
@@ -118,7 +124,9 @@ def cmd_bench(args) -> int:
 
     feed = {"frames": args.frames, "provider": args.provider, "threads": args.threads, "lookahead": args.lookahead}
     if args.pipeline:
-        return _emit(run_pipeline_bench(args.model, **feed, track_direction=args.track_direction), args.out)
+        window = check_track_window(args.track_window)
+        pipe = run_pipeline_bench(args.model, **feed, track_direction=args.track_direction, track_window=window)
+        return _emit(pipe, args.out)
     reference, torch_note = (None, None) if args.no_torch else _torch_reference(args.model, args.checkpoint)
     res = run_bench(
         args.model,
@@ -239,6 +247,7 @@ def add_commands(sub) -> None:
     )
     ho.add_argument("--track-scale", type=int, default=1, metavar="N", help=TRACK_SCALE_HELP)
     ho.add_argument("--track-direction", default="tracks", choices=DIRECTIONS, help=TRACK_DIRECTION_HELP)
+    ho.add_argument("--track-window", type=int, default=WINDOW_FRAMES, metavar="N", help=TRACK_WINDOW_HELP)
     ho.add_argument("--step-smooth", type=float, default=None, help=STEP_SMOOTH_HELP + " (default off)")
     ho.add_argument(
         "--sequences",
@@ -287,6 +296,9 @@ def add_commands(sub) -> None:
     b.add_argument(
         "--track-direction", default="tracks", choices=DIRECTIONS, help="with --pipeline, " + TRACK_DIRECTION_HELP
     )
+    b.add_argument(
+        "--track-window", type=int, default=WINDOW_FRAMES, metavar="N", help="with --pipeline, " + TRACK_WINDOW_HELP
+    )
     b.add_argument("--out", default=None, help="also write the JSON here")
     b.set_defaults(fn=cmd_bench)
 
@@ -329,6 +341,9 @@ def add_commands(sub) -> None:
     va.add_argument("--track-scale", type=int, default=1, metavar="N", help="in the pipeline, " + TRACK_SCALE_HELP)
     va.add_argument(
         "--track-direction", default="tracks", choices=DIRECTIONS, help="in the pipeline, " + TRACK_DIRECTION_HELP
+    )
+    va.add_argument(
+        "--track-window", type=int, default=WINDOW_FRAMES, metavar="N", help="in the pipeline, " + TRACK_WINDOW_HELP
     )
     va.add_argument("--out", default=None, help="write the JSON report here too")
     va.set_defaults(fn=cmd_validate)

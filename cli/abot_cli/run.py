@@ -13,7 +13,7 @@ from pathlib import Path
 
 from abot_edge.errors import AbotEdgeError, InputError
 from abot_edge.stepfilter import DEFAULT_TAU_S as DEFAULT_STEP_SMOOTH_S
-from abot_edge.tracks import DIRECTIONS
+from abot_edge.tracks import DIRECTIONS, WINDOW_FRAMES
 from abot_edge.tracks import MODES as TRACK_MODES
 
 from .common import (
@@ -70,6 +70,7 @@ def run_stream(
     track_refine: str | None = "direction",
     track_scale: int = 1,
     track_direction: str = "tracks",
+    track_window: int | None = None,
     step_smooth: float | None = None,
     max_frames: int | None = None,
     stride: int = 1,
@@ -117,7 +118,7 @@ def run_stream(
     load_package(model, verify_checksums=False)  # a bad package is the first error, before the source's
     source = open_source(spec, layout=layout, topic=topic)
     ahead = lookahead == "on" or (lookahead == "auto" and not getattr(source, "live", False))
-    tracks = track_mode(track_refine, track_scale, track_direction)
+    tracks = track_mode(track_refine, track_scale, track_direction, track_window)
     rec = StreamingReconstructor(
         model,
         provider=provider,
@@ -242,10 +243,12 @@ def run_stream(
             "track_refine": rec.track_cfg.mode if rec.track_cfg is not None else None,
             "track_scale": rec.track_cfg.max_scale if rec.track_cfg is not None else None,
             "track_direction": rec.track_cfg.direction if rec.track_cfg is not None else None,
+            "track_window": rec.track_cfg.window_frames if rec.track_cfg is not None else None,
             "track_fallbacks": rec.stats["track_fallbacks"],
             "track_steps_shrunk": rec.stats["track_steps_shrunk"],  # the parallax check: a still camera
             "track_anchored": rec.stats["track_anchored"],  # solved from the tracks' PnP: a wide baseline
             "track_direction_from_tracks": rec.stats["track_direction_from_tracks"],  # the model's direction replaced
+            "track_window_depth": rec.stats["track_window_depth"],  # lifted on depth triangulated over the window
             "step_smooth_s": rec.step_filter.tau_s if rec.step_filter is not None else None,
             "lookahead": ahead,  # frames fed through stream(): the next one encoded beside this one
             "frames": traj.n,  # written to the trajectory files (a frame interrupted mid-step is not)
@@ -368,6 +371,7 @@ RUN_OPTIONS = (
     "track_refine",
     "track_scale",
     "track_direction",
+    "track_window",
     "step_smooth",
     "max_frames",
     "stride",
@@ -532,6 +536,15 @@ def add_commands(sub) -> None:
         help="the direction the track correction holds each step to: the tracks' where their parallax measures "
         "one that fits them clearly better than the model's (default: better on real wide-baseline footage, the "
         "same on consecutive frames) or always the model's own (docs/evaluation.md)",
+    )
+    r.add_argument(
+        "--track-window",
+        type=int,
+        default=None,
+        metavar="N",
+        help="lift the tracked corners on the depth they triangulate with the frame N before the previous one and "
+        f"the trajectory's poses between them, where enough do (default {WINDOW_FRAMES}, the model's KV window; "
+        "0: the model's depth only; docs/evaluation.md)",
     )
     r.add_argument(
         "--step-smooth",

@@ -187,6 +187,7 @@ def run_pipeline_bench(
     fps_in: float = 30.0,
     lookahead: bool = False,
     track_direction: str = "tracks",
+    track_window: int | None = None,
 ) -> dict:
     """``run``'s pipeline as a user runs it, source decoding excluded: the
     frames are made beforehand at the camera's size (640x480, fitted by the
@@ -199,15 +200,17 @@ def run_pipeline_bench(
     the insert runs beside the next step), ``writers``). ``lookahead``: the
     frames go through ``StreamingReconstructor.stream`` (``step`` then is the
     wait for each result), at ``reconstructor.lookahead_threads`` unless
-    ``threads`` says otherwise. ``track_direction``: ``run --track-direction``."""
+    ``threads`` says otherwise. ``track_direction``, ``track_window``: ``run
+    --track-direction``, ``--track-window`` (None: the default)."""
     import tempfile
     from pathlib import Path
 
     from abot_edge.mapping import MapInserter, VoxelMap
-    from abot_edge.tracks import track_setting
+    from abot_edge.tracks import WINDOW_FRAMES, track_setting
     from abot_edge.writers import TrajectoryWriter
 
-    tracks = track_setting("direction", direction=track_direction)
+    window = WINDOW_FRAMES if track_window is None else track_window
+    tracks = track_setting("direction", direction=track_direction, window=window)
     rec = StreamingReconstructor(
         model_dir,
         provider=provider,
@@ -258,6 +261,7 @@ def run_pipeline_bench(
         "pipeline": {
             "track_refine": "direction",
             "track_direction": rec.track_cfg.direction,
+            "track_window": rec.track_cfg.window_frames,
             "step_smooth_s": rec.step_filter.tau_s if rec.step_filter else None,
         },
         "feed": "stream (lookahead)" if lookahead else "step",

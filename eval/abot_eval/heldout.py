@@ -13,7 +13,7 @@ import numpy as np
 from abot_edge import StreamingReconstructor
 from abot_edge.package import load_package
 from abot_edge.se3 import compose_steps, make_T, relative_steps, so3_log
-from abot_edge.tracks import track_setting
+from abot_edge.tracks import WINDOW_FRAMES, track_setting
 from abot_eval.metrics import constant_velocity, evaluate
 from abot_sim import SimCamera
 
@@ -204,6 +204,7 @@ def evaluate_sequence(
     fov_deg: float = 70.0,
     track_scale: int = 1,
     track_direction: str = "tracks",
+    track_window: int = WINDOW_FRAMES,
 ) -> dict:
     """One held-out sequence (``fps``: the camera's rate; the published
     table is at 15; ``width``, ``height``, ``fov_deg``: the simulated camera,
@@ -226,7 +227,7 @@ def evaluate_sequence(
         pose_only=not recon_every,
         dense_every=max(1, recon_every),
         refiner=refiner,
-        track_refine=track_setting(track_refine, track_scale, track_direction),
+        track_refine=track_setting(track_refine, track_scale, track_direction, track_window),
         step_smooth_s=step_smooth_s,
     ) as rec:
         T_est = []
@@ -239,13 +240,14 @@ def evaluate_sequence(
         fps_ms = rec.graph_latency_ms()
         units = rec.package.units
         fallbacks, anchored = rec.stats["track_fallbacks"], rec.stats["track_anchored"]
-        from_tracks = rec.stats["track_direction_from_tracks"]
+        from_tracks, window = rec.stats["track_direction_from_tracks"], rec.stats["track_window_depth"]
     keep = ("ate_rmse", "rpe_t", "rpe_r", "scale")
     row = {"scene": scene, "trajectory": traj, "seed": seed, "frames": n_frames, "fps": fps, "latency_ms": fps_ms}
     if track_refine:
         row["track_fallbacks"] = fallbacks
         row["track_anchored"] = anchored
         row["track_direction_from_tracks"] = from_tracks
+        row["track_window_depth"] = window
     for name, T in (("model", T_est), ("constant_velocity", constant_velocity(T_gt))) + (
         (("classical_vo", classical_vo(images, cam.K)),) if vo else ()
     ):
@@ -303,6 +305,7 @@ def heldout_table(
     camera: tuple[int, int, float] | None = None,
     track_scale: int = 1,
     track_direction: str = "tracks",
+    track_window: int = WINDOW_FRAMES,
 ) -> dict:
     """Sequence ``k``'s seed ``s`` is ``seed_base + 100 k + s``; the published
     table is the default ``sequences`` from ``HELDOUT_SEED_BASE``. ``camera``:
@@ -329,6 +332,7 @@ def heldout_table(
                     step_smooth_s=step_smooth_s,
                     track_scale=track_scale,
                     track_direction=track_direction,
+                    track_window=track_window,
                     **({"width": camera[0], "height": camera[1], "fov_deg": camera[2]} if camera else {}),
                 )
             )
@@ -361,6 +365,7 @@ def heldout_table(
         "track_refine": track_refine,
         "track_scale": track_scale if track_refine else None,
         "track_direction": track_direction if track_refine else None,
+        "track_window": track_window if track_refine else None,
         "step_smooth_s": step_smooth_s,
         "seed_base": seed_base,
         "camera": list(camera) if camera else None,

@@ -16,7 +16,7 @@ import logging
 import numpy as np
 from abot_devices.datasets import open_layout
 from abot_edge import StreamingReconstructor
-from abot_edge.tracks import track_setting
+from abot_edge.tracks import WINDOW_FRAMES, track_setting
 from abot_eval.metrics import constant_velocity, evaluate
 
 from .heldout import classical_vo, pose_response
@@ -27,17 +27,25 @@ KEEP = ("ate_rmse", "rpe_t", "rpe_r", "scale")
 METHODS = ("model", "pipeline", "constant_velocity", "classical_vo")
 
 
-TRACK_COUNTS = ("track_fallbacks", "track_anchored", "track_direction_from_tracks")
+TRACK_COUNTS = ("track_fallbacks", "track_anchored", "track_direction_from_tracks", "track_window_depth")
 
 
 def _stream(
-    model_dir, images, t, pipeline: bool, track_scale: int = 1, track_direction: str = "tracks"
+    model_dir,
+    images,
+    t,
+    pipeline: bool,
+    track_scale: int = 1,
+    track_direction: str = "tracks",
+    track_window: int = WINDOW_FRAMES,
 ) -> tuple[np.ndarray, dict]:
     """The poses ``[N, 4, 4]`` of the model alone or of ``run``'s pipeline,
     and the pipeline's ``TRACK_COUNTS`` (frames the tracks fell back on, were
-    anchored by PnP, set the direction; empty for the model alone)."""
+    anchored by PnP, set the direction, were lifted on the window's depth;
+    empty for the model alone)."""
     if pipeline:
-        kw = {"track_refine": track_setting("direction", track_scale, track_direction), "step_smooth_s": "auto"}
+        tracks = track_setting("direction", track_scale, track_direction, track_window)
+        kw = {"track_refine": tracks, "step_smooth_s": "auto"}
     else:
         kw = {"track_refine": None}
     with StreamingReconstructor(model_dir, pose_only=not pipeline, **kw) as rec:
@@ -62,6 +70,7 @@ def validate_recording(
     vo: bool = True,
     track_scale: int = 1,
     track_direction: str = "tracks",
+    track_window: int = WINDOW_FRAMES,
 ) -> dict:
     """One recording ``DIR[@A:B]``: every method's Sim(3) ATE / RPE_t / RPE_r
     (gap 1) and scale, or for a still camera how far each wanders."""
@@ -82,7 +91,7 @@ def validate_recording(
     t = seq.t_ns[idx] * 1e-9
     T_gt = seq.poses[idx]
     est = {"model": _stream(model_dir, imgs, t, False)[0]}
-    est["pipeline"], counts = _stream(model_dir, imgs, t, True, track_scale, track_direction)
+    est["pipeline"], counts = _stream(model_dir, imgs, t, True, track_scale, track_direction, track_window)
     est["constant_velocity"] = constant_velocity(T_gt)
     if vo:
         est["classical_vo"] = classical_vo(imgs, seq.K_px)
@@ -120,20 +129,22 @@ def validate(
     progress=None,
     track_scale: int = 1,
     track_direction: str = "tracks",
+    track_window: int = WINDOW_FRAMES,
 ) -> dict:
     """Every ``(name, spec)`` recording; ``targets`` says which of the
     project's bars each moving recording meets. ``track_scale``,
-    ``track_direction``: the pipeline's ``TrackConfig.max_scale`` and
-    ``TrackConfig.direction``."""
+    ``track_direction``, ``track_window``: the pipeline's
+    ``TrackConfig.max_scale``, ``direction`` and ``window_frames``."""
     rows = []
     for name, spec in recordings:
-        rows.append(validate_recording(model_dir, spec, name, vo, track_scale, track_direction))
+        rows.append(validate_recording(model_dir, spec, name, vo, track_scale, track_direction, track_window))
         if progress is not None:
             progress(rows[-1])
     return {
         "model_dir": str(model_dir),
         "track_scale": track_scale,
         "track_direction": track_direction,
+        "track_window": track_window,
         "recordings": rows,
         "targets": targets(rows),
     }

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import deque
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,10 +22,10 @@ from .package import ModelPackage, load_package
 from .pinhole import focal_from_points
 from .preprocess import fit_to, to_rgb_float
 from .runtime import RuntimeConfig, make_session
-from .se3 import PoseChain, make_T, so3_exp, svd_orthogonalize, transform_points
+from .se3 import PoseChain, inv_T, make_T, so3_exp, svd_orthogonalize, transform_points
 from .source import Frame
 from .stepfilter import DEFAULT_TAU_S, StepLengthFilter
-from .tracks import TrackConfig, klt_tracks, refine_step, to_gray_u8
+from .tracks import TrackConfig, refine_step, to_gray_u8, window_tracks
 
 log = logging.getLogger(__name__)
 
@@ -293,9 +294,16 @@ class StreamingReconstructor:
             "track_steps_shrunk": 0,
             "track_anchored": 0,
             "track_direction_from_tracks": 0,
+            "track_window_depth": 0,
         }
         self._track_prev: tuple[np.ndarray, np.ndarray, float] | None = None  # gray, depth, focal of frame n-1
         self._gray_prev: np.ndarray | None = None  # the last admitted frame's track image
+        # the window depth (TrackConfig.window_frames = K): the track images of
+        # the last admitted frames (K + 2: one may be a frame read ahead and
+        # dropped) and the chain's poses of the last K + 1 processed ones
+        k = self.track_cfg.window_frames if self.track_cfg is not None else 0
+        self._gray_back: deque = deque(maxlen=k + 2 if k else 0)
+        self._pose_back: deque = deque(maxlen=k + 1 if k else 0)
         # KLT of frame n-1 -> n runs on this thread while the graphs run (OpenCV
         # and onnxruntime release the GIL). On 2 cores the sessions keep both
         # threads: 36.9 fps for the whole pipeline against 34.1 with one
@@ -329,6 +337,8 @@ class StreamingReconstructor:
             self.step_filter.reset()
         self._track_prev = None
         self._gray_prev = None
+        self._gray_back.clear()
+        self._pose_back.clear()
         self._last_ts = self._admit_ts = None
         self._last_size = None
         self.index = 0
@@ -499,6 +509,8 @@ class StreamingReconstructor:
                 _quiet_result(pending[2] if pending is not None else None)
                 if read_ahead is not None:  # a frame read ahead and never processed: as if it had not come
                     self._gray_prev, self._admit_ts = last
+                    if read_ahead[3] is not None and self._gray_back:
+                        self._gray_back.pop()
             finally:
                 self._streaming = False
 
@@ -526,12 +538,18 @@ class StreamingReconstructor:
 
     def _submit_tracks(self, gray):
         """Start the KLT tracks from the previous admitted frame to this one
-        on the tracks' thread (None on the first frame and after a reset)."""
+        on the tracks' thread (None on the first frame and after a reset),
+        with the previous frame's corners tracked back ``window_frames``
+        frames where the stream has them."""
         klt = None
         if gray is not None and self._gray_prev is not None:
             k = gray.shape[0] // self.H
-            klt = self._track_pool.submit(klt_tracks, self._gray_prev, gray, self.track_cfg, k)
+            K = self.track_cfg.window_frames
+            old = self._gray_back[-(K + 1)] if K and len(self._gray_back) >= K + 1 else None
+            klt = self._track_pool.submit(window_tracks, old, self._gray_prev, gray, self.track_cfg, k)
         self._gray_prev = gray
+        if gray is not None and self._gray_back.maxlen:
+            self._gray_back.append(gray)
         return klt
 
     def _encode(self, frame: np.ndarray, slot: int, first: bool) -> float:
@@ -579,6 +597,8 @@ class StreamingReconstructor:
         if self.step_filter is not None and T_prev_cur is not None:
             T_prev_cur, step_raw = self._filter_step(T_prev_cur, track_info, timestamp)
         T_world_cam = self.chain.T_world_cur.copy() if T_prev_cur is None else self.chain.push(T_prev_cur)
+        if self._pose_back.maxlen:
+            self._pose_back.append(T_world_cam.copy())
         res = FrameResult(
             index=n,
             timestamp=timestamp,
@@ -652,17 +672,21 @@ class StreamingReconstructor:
         """The model's step refined by the KLT tracks (tracked beside the
         graphs: ``klt``), with the previous frame's depth and focal."""
         t0 = time.perf_counter()
-        tracks = klt.result() if klt is not None else None  # waits only when the graphs were quicker
+        tracks, back = klt.result() if klt is not None else (None, None)  # waits only when the graphs were quicker
         track_info = None
         if T_prev_cur is not None and self._track_prev is not None:
             g_prev, z_prev, f_prev = self._track_prev
             T_model = T_prev_cur
-            T_prev_cur, track_info = refine_step(g_prev, gray, z_prev, f_prev, T_model, self.track_cfg, tracks)
+            window = None
+            if back is not None and len(self._pose_back) == self._pose_back.maxlen:
+                window = (*back, inv_T(self._pose_back[0]) @ self._pose_back[-1])
+            T_prev_cur, track_info = refine_step(g_prev, gray, z_prev, f_prev, T_model, self.track_cfg, tracks, window)
             track_info.update(T_model=T_model, focal_px=f_prev)
             self.stats["track_fallbacks"] += int(track_info["used"] == 0)
             self.stats["track_steps_shrunk"] += int("length_scale" in track_info)
             self.stats["track_anchored"] += int(track_info["anchored"] > 0)
             self.stats["track_direction_from_tracks"] += int(track_info["direction_from_tracks"])
+            self.stats["track_window_depth"] += int(track_info["window_points"] > 0)
         lat["tracks"] = (time.perf_counter() - t0) * 1e3
         self._track_ms += lat["tracks"]
         self._track_calls += 1

@@ -71,6 +71,7 @@ from .se3 import inv_T, so3_exp
 
 MODES = ("rotation", "direction", "full")
 DIRECTIONS = ("tracks", "model")
+WINDOW_FRAMES = 10  # the oldest frame of the model's KV window (11 frames) before the previous one
 
 
 @dataclass(frozen=True)
@@ -142,6 +143,12 @@ class TrackConfig:
     direction_min_deg: float = 30.0
     direction_homography_max: float = 0.8
     max_scale: int = 1
+    window_frames: int = WINDOW_FRAMES
+    window_sigma_px: float = 0.5
+    window_depth_rel_max: float = 0.3
+    window_ratio: float = 3.0
+    window_min_points: int = 30
+    window_min_angle_deg: float = 30.0
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -150,6 +157,8 @@ class TrackConfig:
             raise ValueError(f"unknown {self.direction=}; one of {DIRECTIONS}")
         if not (isinstance(self.max_scale, int) and 1 <= self.max_scale <= 8):
             raise ValueError(f"max_scale={self.max_scale!r} must be an integer from 1 to 8")
+        if not (isinstance(self.window_frames, int) and 0 <= self.window_frames <= 64):
+            raise ValueError(f"window_frames={self.window_frames!r} must be an integer from 0 (off) to 64")
 
     def scale_for(self, h: int, w: int, H: int, W: int) -> int:
         """The factor over the ``H x W`` model input the tracks of a ``h x w``
@@ -161,15 +170,18 @@ class TrackConfig:
         return asdict(self)
 
 
-def track_setting(mode: str | None, max_scale: int = 1, direction: str = "tracks") -> str | TrackConfig | None:
+def track_setting(
+    mode: str | None, max_scale: int = 1, direction: str = "tracks", window: int = WINDOW_FRAMES
+) -> str | TrackConfig | None:
     """The reconstructor's ``track_refine`` for a mode (None / "off": no
-    tracks), a track resolution (``TrackConfig.max_scale``) and the prior's
-    direction (``TrackConfig.direction``)."""
+    tracks), a track resolution (``TrackConfig.max_scale``), the prior's
+    direction (``TrackConfig.direction``) and the window depth's reach
+    (``TrackConfig.window_frames``, 0: off)."""
     if mode in (None, "off"):
         return None
-    if (max_scale, direction) == (1, "tracks"):
+    if (max_scale, direction, window) == (1, "tracks", WINDOW_FRAMES):
         return mode
-    return TrackConfig(mode, max_scale=max_scale, direction=direction)
+    return TrackConfig(mode, max_scale=max_scale, direction=direction, window_frames=window)
 
 
 def to_gray_u8(frame: np.ndarray) -> np.ndarray:
@@ -177,6 +189,26 @@ def to_gray_u8(frame: np.ndarray) -> np.ndarray:
     import cv2
 
     return cv2.cvtColor(np.clip(frame * 255.0 + 0.5, 0, 255).astype(np.uint8), cv2.COLOR_RGB2GRAY)
+
+
+def _lk_both_ways(g0: np.ndarray, g1: np.ndarray, p0: np.ndarray, cfg: TrackConfig, scale: int):
+    """Pyramidal LK of the points ``p0`` ``[N, 1, 2]`` float32 from ``g0`` into
+    ``g1`` and back: where they went and which came back to within ``fb_px``."""
+    import cv2
+
+    win = cfg.window_px * scale
+    lk = {"winSize": (win, win), "maxLevel": cfg.levels}
+    p1, st, _ = cv2.calcOpticalFlowPyrLK(g0, g1, p0, None, **lk)
+    pb, st2, _ = cv2.calcOpticalFlowPyrLK(g1, g0, p1, None, **lk)
+    back = np.linalg.norm((pb - p0).reshape(-1, 2), axis=1)
+    return p1.reshape(-1, 2), (st.ravel() == 1) & (st2.ravel() == 1) & (back < cfg.fb_px * scale)
+
+
+def _to_input(p: np.ndarray, scale: int) -> np.ndarray:
+    """Pixels of the image at ``scale`` times the model input -> the input's
+    (pixel centres: model pixel i is at i, so u = (u_s + 0.5) / s - 0.5)."""
+    p = p.astype(np.float64)
+    return p if scale == 1 else (p + 0.5) / scale - 0.5
 
 
 def klt_tracks(
@@ -197,16 +229,82 @@ def klt_tracks(
     p0 = cv2.goodFeaturesToTrack(gray_prev, cfg.max_corners, cfg.quality, cfg.min_distance_px * scale)
     if p0 is None:
         return empty, empty
-    win = cfg.window_px * scale
-    lk = {"winSize": (win, win), "maxLevel": cfg.levels}
-    p1, st, _ = cv2.calcOpticalFlowPyrLK(gray_prev, gray_cur, p0, None, **lk)
-    pb, st2, _ = cv2.calcOpticalFlowPyrLK(gray_cur, gray_prev, p1, None, **lk)
-    back = np.linalg.norm((pb - p0).reshape(-1, 2), axis=1)
-    ok = (st.ravel() == 1) & (st2.ravel() == 1) & (back < cfg.fb_px * scale)
-    a, b = p0.reshape(-1, 2)[ok].astype(np.float64), p1.reshape(-1, 2)[ok].astype(np.float64)
-    if scale != 1:  # pixel centres: model pixel i is at i, so u = (u_s + 0.5) / s - 0.5
-        a, b = (a + 0.5) / scale - 0.5, (b + 0.5) / scale - 0.5
-    return a, b
+    p1, ok = _lk_both_ways(gray_prev, gray_cur, p0, cfg, scale)
+    return _to_input(p0.reshape(-1, 2)[ok], scale), _to_input(p1[ok], scale)
+
+
+def klt_back(
+    gray_prev: np.ndarray, gray_old: np.ndarray, a: np.ndarray, cfg: TrackConfig, scale: int = 1
+) -> tuple[np.ndarray, np.ndarray]:
+    """The corners ``a`` (``klt_tracks``' starts, the model input's pixels)
+    tracked from ``gray_prev`` back into an older frame ``gray_old``: where
+    they were ``[N, 2]`` and which of them tracked there and back (``[N]``
+    bool; none where the sizes differ)."""
+    if gray_old.shape != gray_prev.shape or not len(a):
+        return np.zeros((len(a), 2)), np.zeros(len(a), bool)
+    p0 = (a * scale + 0.5 * (scale - 1)).astype(np.float32).reshape(-1, 1, 2)
+    p1, ok = _lk_both_ways(gray_prev, gray_old, p0, cfg, scale)
+    return _to_input(p1, scale), ok
+
+
+def window_tracks(
+    gray_old: np.ndarray | None, gray_prev: np.ndarray, gray_cur: np.ndarray, cfg: TrackConfig, scale: int = 1
+):
+    """``klt_tracks(gray_prev, gray_cur)`` and, where there is an older frame
+    ``gray_old`` (``window_frames`` before ``gray_prev``), its corners
+    tracked back into it (``klt_back``; else None): ``((a, b), back)``."""
+    a, b = klt_tracks(gray_prev, gray_cur, cfg, scale)
+    return (a, b), (klt_back(gray_prev, gray_old, a, cfg, scale) if gray_old is not None else None)
+
+
+def _off_axis_deg(t: np.ndarray) -> float:
+    """The angle (deg) between a camera's motion ``t`` and its optical axis,
+    forwards or backwards (0 for no motion)."""
+    n = float(np.linalg.norm(t))
+    return float(np.degrees(np.arccos(min(1.0, abs(t[2]) / n)))) if n > 0 else 0.0
+
+
+def window_depth(
+    a: np.ndarray, a_old: np.ndarray, ok: np.ndarray, T_old_prev: np.ndarray, K: np.ndarray, z_model: np.ndarray, cfg
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The corners ``a`` (previous frame, pixels) triangulated with where they
+    were ``window_frames`` back (``a_old``, tracked where ``ok``) and the
+    chain's pose between the two frames (``X_old = T_old_prev X_prev``):
+    their depth in the previous camera, brought to the model depth's units
+    (``z_model``, at the same corners) by the median ratio, its relative
+    standard deviation from ``window_sigma_px`` of track noise, and which
+    corners hold it: tracked, in front, at most ``window_depth_rel_max``,
+    reprojected within 2 ``window_sigma_px`` and within ``window_ratio`` of
+    the model's depth after the scale. ``(z, rel, good)``, ``[N]`` each;
+    no corner good where fewer than ``window_min_points`` are before the
+    ratio test."""
+    n = len(a)
+    f = K[0, 0]
+    Ki = np.linalg.inv(K)
+    xp, xo = np.c_[a, np.ones(n)] @ Ki.T, np.c_[a_old, np.ones(n)] @ Ki.T
+    R, t = T_old_prev[:3, :3], T_old_prev[:3, 3]
+    rx = xp @ R.T  # the corners' rays in the old camera
+    c, d = np.cross(xo, rx), np.cross(xo, t)
+    with np.errstate(all="ignore"):
+        z = -(c * d).sum(1) / np.maximum((c * c).sum(1), 1e-18)  # least squares of xo x (z R xp + t) = 0
+
+        def proj(z):
+            X = z[:, None] * rx + t
+            return f * X[:, :2] / X[:, 2:]
+
+        uv = proj(z)
+        px_per_z = np.linalg.norm(proj(z * 1.01) - uv, axis=1) / (0.01 * np.abs(z))
+        rel = cfg.window_sigma_px / (px_per_z * np.abs(z))
+        res = np.linalg.norm(uv - f * xo[:, :2], axis=1)
+        good = ok & np.isfinite(z) & (z > 0) & np.isfinite(rel) & (rel < cfg.window_depth_rel_max)
+        good &= (res < 2 * cfg.window_sigma_px) & np.isfinite(z_model) & (z_model > 1e-3)
+    if good.sum() < cfg.window_min_points:
+        return z, rel, np.zeros(n, bool)
+    s = float(np.median(z[good] / z_model[good]))
+    with np.errstate(all="ignore"):
+        r = z / (s * np.where(good, z_model, 1.0))
+        good &= (r > 1 / cfg.window_ratio) & (r < cfg.window_ratio)
+    return z / s, rel, good
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -325,6 +423,7 @@ def _model_kept(info: dict) -> dict:
     """``info`` of a solve that gave up: the model's pose comes back as it was."""
     info["direction_from_tracks"] = False
     info["anchored"] = 0
+    info["window_points"] = 0
     return info
 
 
@@ -356,6 +455,7 @@ def refine_step(
     T_prev_cur: np.ndarray,
     cfg: TrackConfig,
     tracks: tuple[np.ndarray, np.ndarray] | None = None,
+    window: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, dict]:
     """The model's ``T_prev_cur`` ``[4, 4]`` refined by tracks (see the module
     docstring). ``depth_prev`` ``[H, W]``: the previous frame's depth (model
@@ -372,6 +472,7 @@ def refine_step(
 
     H, W = depth_prev.shape
     info = {"tracks": 0, "used": 0, "rot_change_deg": 0.0, "anchored": 0, "direction_from_tracks": False}
+    info["window_points"] = 0
     if not (np.isfinite(focal_px) and focal_px > 0):
         return T_prev_cur, info
     a, b = klt_tracks(gray_prev, gray_cur, cfg) if tracks is None else tracks
@@ -394,8 +495,14 @@ def refine_step(
         a[:, 1:].astype(np.float32),
         cv2.INTER_LINEAR,
     ).ravel()
+    rel = np.full(len(z), cfg.depth_rel)
+    if window is not None and _off_axis_deg(window[2][:3, 3]) >= cfg.window_min_angle_deg:
+        z_w, rel_w, good = window_depth(a, *window, K, z, cfg)
+        if good.sum() >= cfg.window_min_points:
+            z, rel = np.where(good, z_w, z), np.where(good, rel_w, rel)
+            info["window_points"] = int(good.sum())
     ok = np.isfinite(z) & (z > 1e-3)
-    a, b, z = a[ok], b[ok], z[ok].astype(np.float64)
+    a, b, z, rel = a[ok], b[ok], z[ok].astype(np.float64), rel[ok]
     if len(a) < cfg.min_tracks:
         return T_model, _model_kept(info)
     X = np.stack([(a[:, 0] - cx) / focal_px * z, (a[:, 1] - cy) / focal_px * z, z], 1)  # [N, 3] previous camera
@@ -420,7 +527,7 @@ def refine_step(
         jz = (uv_z - uv) / (eps * z[:, None])  # [N, 2]
         # C = sigma^2 I + s_z^2 j j^T, inverted by Sherman-Morrison:
         # C^-1 = (I - kappa j j^T) / sigma^2, kappa = s_z^2 / (sigma^2 + s_z^2 |j|^2)
-        s2 = (cfg.depth_rel * z) ** 2  # [N] the depth's variance
+        s2 = (rel * z) ** 2  # [N] the depth's variance
         return uv, J, jz, s2 / (cfg.sigma_px**2 + s2 * (jz * jz).sum(1))
 
     uv, J, jz, kappa = at(x_m)

@@ -40,7 +40,7 @@ def test_validate_scores_moving_and_still_recordings(tiny_package, recordings, t
     assert st["still"] and st["gt_spread_m"] == 0.0 and "moved" in st["pipeline"]
     assert set(rep["targets"]["mov"]) >= {"model_beats_cv_rpe_t", "pipeline_beats_vo_ate", "scale_within_0.67_1.5"}
     assert rep["targets"]["still"]["pipeline_still_under_2cm"] == (st["pipeline"]["moved"]["max_m"] < 0.02)
-    assert rep["track_direction"] == "tracks"
+    assert rep["track_direction"] == "tracks" and rep["track_window"] == 10
     # the model's own direction for the pipeline, on every 2nd frame of the recording
     assert (
         main(
@@ -53,6 +53,8 @@ def test_validate_scores_moving_and_still_recordings(tiny_package, recordings, t
                 "--no-vo",
                 "--track-direction",
                 "model",
+                "--track-window",
+                "0",
                 "--out",
                 str(out),
             ]
@@ -62,6 +64,7 @@ def test_validate_scores_moving_and_still_recordings(tiny_package, recordings, t
     rep = json.loads(out.read_text())
     assert rep["track_direction"] == "model" and rep["recordings"][0]["frames"] == 5
     assert rep["recordings"][0]["track_direction_from_tracks"] == 0
+    assert rep["track_window"] == 0 and rep["recordings"][0]["track_window_depth"] == 0
     assert np.isfinite(rep["recordings"][0]["pipeline"]["ate_rmse"])
     assert "| mov (10 frames) |" in capsys.readouterr().err
 

@@ -67,7 +67,7 @@ def test_pipeline_bench_reports_every_stage_of_runs_pipeline(tiny_package, tmp_p
     assert sum(ms["step_parts"].values()) <= ms["step"] * 1.05
     rows = [ln for ln in (tmp_path / "trajectory_tum.txt").read_text().splitlines() if not ln.startswith("#")]
     assert len(rows) == 12 and r["map_points"] > 0
-    assert r["pipeline"]["track_direction"] == "tracks"  # run's default
+    assert r["pipeline"]["track_direction"] == "tracks" and r["pipeline"]["track_window"] == 10  # run's default
 
 
 def test_gpu_check_script_dry_run_on_cpu(tmp_path):

@@ -109,11 +109,15 @@ def test_run_on_video_writes_all_outputs(tiny_package, video, tmp_path, capsys):
     assert {"dense_head", "tracks"} <= set(s3["latency_ms"]) and len(read_tum(out3 / "trajectory_tum.txt")[0]) == 6
     assert s3["track_scale"] == 1 and 0 <= s3["track_anchored"] <= 5 - s3["track_fallbacks"]
     assert s3["track_direction"] == "tracks" and 0 <= s3["track_direction_from_tracks"] <= 5
+    assert s3["track_window"] == 10 and s3["track_window_depth"] == 0  # 6 frames: none has one 10 back
     out4 = tmp_path / "model_dir"
     argv4 = [str(out4) if a == str(out3) else a for a in argv]
-    assert main([*argv4, "--track-direction", "model"]) == 0
+    assert main([*argv4, "--track-direction", "model", "--track-window", "0"]) == 0
     s4 = json.loads((out4 / "summary.json").read_text())
     assert s4["track_direction"] == "model" and s4["track_direction_from_tracks"] == 0
+    assert s4["track_window"] == 0 and s4["track_window_depth"] == 0
+    assert main([*argv4, "--track-window", "-1"]) == 2  # a clear error, not a traceback
+    assert "--track-window -1" in capsys.readouterr().err
     assert main([*argv, "--track-refine", "rotation", "--track-scale", "2"]) == 0
     assert json.loads((out3 / "summary.json").read_text())["track_scale"] == 2
     assert main([*argv, "--track-scale", "0"]) == 2  # a clear error, not a traceback
@@ -327,9 +331,11 @@ def test_heldout_cli_takes_sequences_and_a_seed_base(tiny_package, tmp_path, cap
     res = json.loads(out.read_text())
     assert res["camera"] == [124, 38, 81.0]
     argv3 = ["heldout", "--model", str(tiny_package), "--frames", "4", "--no-vo", "--track-refine", "direction"]
-    assert main([*argv3, "--track-direction", "model", "--sequences", "room:handheld", "--out", str(out)]) == 0
+    argv3 += ["--track-direction", "model", "--track-window", "2", "--sequences", "room:handheld", "--out", str(out)]
+    assert main(argv3) == 0
     res = json.loads(out.read_text())
     assert res["track_direction"] == "model" and res["rows"][0]["track_direction_from_tracks"] == 0
+    assert res["track_window"] == 2 and 0 <= res["rows"][0]["track_window_depth"] <= 1
     assert main([*argv, "--camera", "wide"]) == 2
     assert "WIDTHxHEIGHT@HFOV_DEG" in capsys.readouterr().err
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from abot_edge import StreamingReconstructor
 from abot_edge.se3 import inv_T, make_T, so3_exp, so3_log
-from abot_edge.tracks import TrackConfig, klt_tracks, refine_step, to_gray_u8
+from abot_edge.tracks import TrackConfig, klt_back, klt_tracks, refine_step, to_gray_u8, window_depth
 from abot_sim import SimCamera
 
 DEFAULT = Path(__file__).resolve().parents[2] / "models" / "default"
@@ -165,6 +165,76 @@ def test_a_direction_is_judged_at_the_rotation_that_suits_it():
     assert _sampson_px2(_skew(-R_off @ fwd) @ R_off, x1, x2, 160.0) > 100 * noise
     assert direction_fit_px2(x1, x2, fwd, [R_off], 160.0) < 2 * noise
     assert direction_fit_px2(x1, x2, side, [R_off, R_true], 160.0) > 100 * noise
+
+
+def test_the_window_depth_is_the_triangulated_shape_in_the_models_units():
+    """Corners 1.5-5 m ahead seen again from a frame 0.25 m and 3 deg away
+    (0.1-px tracks), the model's depth 1.7x too far with 30% noise: the
+    triangulated depth keeps the true shape (median error 0.5%, asserted
+    2%) at the model's scale (within 8% of 1.7), its relative standard
+    deviation a few percent; corners that did not track or tracked 4 px off
+    their epipolar line are not used; a baseline a thousand times shorter
+    triangulates nothing."""
+    rng = np.random.default_rng(3)
+    K = np.array([[150.0, 0, 111.5], [0, 150.0, 62.5], [0, 0, 1]])
+    n = 200
+    a, z = rng.uniform([5, 5], [219, 121], (n, 2)), rng.uniform(1.5, 5.0, n)
+    X = np.c_[(a - K[:2, 2]) / 150.0 * z[:, None], z]  # previous camera
+
+    def seen_from(T_old_prev):
+        Xo = X @ T_old_prev[:3, :3].T + T_old_prev[:3, 3]
+        return Xo[:, :2] / Xo[:, 2:] * 150.0 + K[:2, 2] + rng.normal(0, 0.1, (n, 2))
+
+    T_op = make_T(so3_exp(np.radians([1.0, -3.0, 0.5])), np.array([0.25, 0.03, 0.05]))
+    a_old = seen_from(T_op)
+    z_model = 1.7 * z * (1 + 0.3 * rng.standard_normal(n))
+    ok = np.ones(n, bool)
+    ok[:10] = False
+    a_old[10:20] += [0.0, 4.0]
+    z_w, rel, good = window_depth(a, a_old, ok, T_op, K, z_model, TrackConfig())
+    assert good.sum() >= 150 and not good[:20].any()
+    scale = np.median(z_w[good] / z[good])
+    assert scale == pytest.approx(1.7, rel=0.08)
+    assert np.median(np.abs(z_w[good] / (scale * z[good]) - 1)) < 0.02
+    assert np.median(rel[good]) < 0.1
+    short = make_T(T_op[:3, :3], 1e-3 * T_op[:3, 3])
+    assert not window_depth(a, seen_from(short), ok, short, K, z_model, TrackConfig())[2].any()
+
+
+@pytest.mark.parametrize("traj,seed", [("handheld", 11), ("real:fr2_desk", 15)])
+def test_the_window_depth_corrects_a_model_depth_with_the_wrong_shape(traj, seed):
+    """Frame 10 -> 11 of a simulated room, the model's depth 1.7x too far and
+    tilted (+-30% across, +-20% down), its direction 40 deg off. The
+    recorded handheld motion (fr2_desk) moved sideways since frame 0: lifted
+    on that depth the tracks turn the direction to 28 deg off (measured),
+    lifted on the depth the corners triangulate with frame 0 (the chain's
+    pose, here the truth) to 19. The synthetic walker moved within 30 deg
+    of its optical axis: no window depth (measured with it: 33 -> 28)."""
+    cam = SimCamera("room", traj, n_frames=14, width=224, height=126, seed=seed)
+    fo, fp, fc = cam.frame_with_gt(0), cam.frame_with_gt(10), cam.frame_with_gt(11)
+    go, gp, gc = (cv2.cvtColor(x["image"], cv2.COLOR_RGB2GRAY) for x in (fo, fp, fc))
+    true = inv_T(fp["T_world_cam"]) @ fc["T_world_cam"]
+    H, W = fp["depth"].shape
+    yy, xx = np.mgrid[0:H, 0:W]
+    z_bad = fp["depth"] * 1.7 * (1 + 0.6 * (xx / W - 0.5)) * (1 + 0.4 * (yy / H - 0.5))
+    t = true[:3, 3]
+    bad = make_T(true[:3, :3], 1.7 * so3_exp(np.radians([0, 40, 0])) @ t)
+    cfg = TrackConfig()
+    tracks = klt_tracks(gp, gc, cfg)
+    window = (*klt_back(gp, go, tracks[0], cfg), inv_T(fo["T_world_cam"]) @ fp["T_world_cam"])
+
+    def off_deg(T):
+        return float(np.degrees(np.arccos(T[:3, 3] @ t / np.linalg.norm(T[:3, 3]) / np.linalg.norm(t))))
+
+    T0, info0 = refine_step(gp, gc, z_bad, cam.K[0, 0], bad, cfg, tracks)
+    T1, info1 = refine_step(gp, gc, z_bad, cam.K[0, 0], bad, cfg, tracks, window)
+    assert info0["window_points"] == 0 and off_deg(bad) > 39
+    if traj == "handheld":  # forwards: the corners near the focus of expansion have no parallax to triangulate
+        assert info1["window_points"] == 0 and np.array_equal(T1, T0)
+        T1, info1 = refine_step(gp, gc, z_bad, cam.K[0, 0], bad, TrackConfig(window_min_angle_deg=0.0), tracks, window)
+    assert info1["window_points"] >= 100 and off_deg(T1) < off_deg(T0) - (2.0 if traj == "handheld" else 5.0)
+    off = TrackConfig(window_min_points=10_000)  # too few triangulated corners: the model's depth, as without
+    assert np.array_equal(refine_step(gp, gc, z_bad, cam.K[0, 0], bad, off, tracks, window)[0], T0)
 
 
 def test_the_parallax_is_what_the_rotation_does_not_explain():
@@ -337,3 +407,37 @@ def test_stream_with_tracks_and_the_step_filter_is_step_and_an_early_stop_keeps_
         x, y = a.step(imgs[6], timestamp=ts[6]), b.step(imgs[6], timestamp=ts[6])
         assert x.tracks["used"] > 0 and x.tracks["used"] == y.tracks["used"]
         np.testing.assert_array_equal(x.T_world_cam, y.T_world_cam)
+
+
+def test_the_window_depth_in_the_stream_is_steps_and_an_early_stop_keeps_its_frames():
+    """With the window depth on (``window_frames`` 3 and at any angle to the
+    optical axis, so that 12 frames can use it): the lookahead feed gives step()'s poses to the bit and uses the
+    window on the same frames; a consumer that stops early leaves the
+    window's frames as step() would have them (the frame read ahead is not
+    among them), so both go on alike. ``window_frames`` 0 uses none."""
+    cam = SimCamera("room", "real:fr2_desk", n_frames=13, width=448, height=252, seed=31)
+    imgs, ts = [f.image for f in cam], [float(t) for t in cam.times]
+    cfg = TrackConfig(mode="direction", window_frames=3, window_min_points=10, window_min_angle_deg=0.0)
+    opts = dict(track_refine=cfg, step_smooth_s=1.0)
+    with StreamingReconstructor(DEFAULT, **opts) as a, StreamingReconstructor(DEFAULT, threads=1, **opts) as b:
+        want = [a.step(im, timestamp=t) for im, t in zip(imgs[:10], ts[:10], strict=True)]
+        got = [r for _, r in b.stream(zip(imgs[:10], ts[:10], strict=True))]
+        used = [r.tracks and r.tracks["window_points"] for r in want]
+        assert [r.tracks and r.tracks["window_points"] for r in got] == used
+        assert not any(used[:4]) and sum(bool(u) for u in used) >= 3 and a.stats["track_window_depth"] >= 3
+        for x, y in zip(want, got, strict=True):
+            np.testing.assert_array_equal(x.T_world_cam, y.T_world_cam)
+        b.reset()
+        for k, _ in b.stream(zip(imgs[:9], ts[:9], strict=True)):
+            if k == 5:
+                break  # frames 0-6 processed, frame 7 read ahead
+        a.reset()
+        for im, t in zip(imgs[:7], ts[:7], strict=True):
+            a.step(im, timestamp=t)
+        for im, t in zip(imgs[9:], ts[9:], strict=True):
+            x, y = a.step(im, timestamp=t), b.step(im, timestamp=t)
+            assert x.tracks["window_points"] == y.tracks["window_points"] > 0
+            np.testing.assert_array_equal(x.T_world_cam, y.T_world_cam)
+    with StreamingReconstructor(DEFAULT, track_refine=TrackConfig(window_frames=0)) as c:
+        out = [c.step(im) for im in imgs[:6]]
+        assert all(r.tracks["window_points"] == 0 for r in out[1:]) and c.stats["track_window_depth"] == 0
