@@ -58,7 +58,22 @@ kept). Judged at the essential matrix's own rotation the model's direction
 lost to a yaw taken for a sideways step on the simulator's street drives;
 at the rotation that suits it best it does not, and the consecutive
 15-fps sequences, where the model's direction is right, never switch
-(docs/evaluation.md). numpy + OpenCV only.
+(docs/evaluation.md).
+
+The window depth: the model's depth is a prior with the wrong shape on real
+footage (a tilt, a room's far wall), and with ``depth_rel`` 8 the solve
+hardly uses it. The previous frame's corners are tracked back into the frame
+``window_frames`` before it (10: the oldest of the model's KV window) and
+triangulated with the trajectory's own poses between the two; where at
+least ``window_min_points`` triangulate well (``window_depth``) and the
+camera moved at least ``window_min_angle_deg`` off its optical axis between
+them, the solve lifts those corners on that depth (in the model depth's
+units, each with its own standard deviation) instead. Forwards (a car, a
+walking robot) the corners near the focus of expansion have no parallax,
+the trajectory's degree of error moves that point by more pixels than the
+rest triangulate with, and the model's forward direction is right: there
+it stays off (measured on the simulator's drives and walks, where the
+window cost RPE_t; docs/evaluation.md). numpy + OpenCV only.
 """
 
 from __future__ import annotations
@@ -115,7 +130,15 @@ class TrackConfig:
     model's step length, else the model's; ``"model"`` always the model's
     own. Better on every real wide-baseline recording measured, the same on
     consecutive frames and on the simulator's 15-fps sequences
-    (docs/evaluation.md)."""
+    (docs/evaluation.md).
+
+    The window depth (see the module docstring): ``window_frames`` back
+    (0: off), a corner's depth held where it triangulates to at most
+    ``window_depth_rel_max`` relative error at ``window_sigma_px`` of track
+    noise, reprojects within twice that, and is within ``window_ratio`` of
+    the model's depth after the median scale; used where at least
+    ``window_min_points`` corners hold it and the motion between the two
+    frames is at least ``window_min_angle_deg`` off the optical axis."""
 
     mode: str = "direction"
     max_corners: int = 400
@@ -238,13 +261,19 @@ def klt_back(
 ) -> tuple[np.ndarray, np.ndarray]:
     """The corners ``a`` (``klt_tracks``' starts, the model input's pixels)
     tracked from ``gray_prev`` back into an older frame ``gray_old``: where
-    they were ``[N, 2]`` and which of them tracked there and back (``[N]``
-    bool; none where the sizes differ)."""
+    they were ``[N, 2]`` and which of them LK found there (``[N]`` bool; none
+    where the sizes differ). One way only: the triangulation judges them
+    (``window_depth``: its residual, the ratio to the model's depth), and the
+    way back would double the cost (5 ms for 350 corners at 224x126) for no
+    gain (7-Scenes 800-999: 0.049 / 0.0083 with it, 0.045 / 0.0082 without)."""
+    import cv2
+
     if gray_old.shape != gray_prev.shape or not len(a):
         return np.zeros((len(a), 2)), np.zeros(len(a), bool)
     p0 = (a * scale + 0.5 * (scale - 1)).astype(np.float32).reshape(-1, 1, 2)
-    p1, ok = _lk_both_ways(gray_prev, gray_old, p0, cfg, scale)
-    return _to_input(p1, scale), ok
+    win = cfg.window_px * scale
+    p1, st, _ = cv2.calcOpticalFlowPyrLK(gray_prev, gray_old, p0, None, winSize=(win, win), maxLevel=cfg.levels)
+    return _to_input(p1.reshape(-1, 2), scale), st.ravel() == 1
 
 
 def window_tracks(
