@@ -62,26 +62,26 @@ def _sigterm_to_interrupt() -> None:
     signal.signal(signal.SIGTERM, handler)
 
 
-def check_track_scale(scale: int) -> int:
-    """``--track-scale`` as told, or a clear error (before minutes of streaming)."""
+def _track_option(flag: str, field: str, value: int) -> int:
+    """A ``TrackConfig`` option as told, or a clear error naming ``flag``
+    (before minutes of streaming)."""
     from abot_edge.tracks import TrackConfig
 
     try:
-        TrackConfig(max_scale=scale)
+        TrackConfig(**{field: value})
     except ValueError as e:
-        raise AbotEdgeError(f"--track-scale {scale}: {e}") from None
-    return scale
+        raise AbotEdgeError(f"{flag} {value}: {e}") from None
+    return value
+
+
+def check_track_scale(scale: int) -> int:
+    """``--track-scale`` as told, or a clear error."""
+    return _track_option("--track-scale", "max_scale", scale)
 
 
 def check_track_window(frames: int) -> int:
-    """``--track-window`` as told, or a clear error (before minutes of streaming)."""
-    from abot_edge.tracks import TrackConfig
-
-    try:
-        TrackConfig(window_frames=frames)
-    except ValueError as e:
-        raise AbotEdgeError(f"--track-window {frames}: {e}") from None
-    return frames
+    """``--track-window`` as told, or a clear error."""
+    return _track_option("--track-window", "window_frames", frames)
 
 
 def track_mode(mode: str | None, scale: int = 1, direction: str = "tracks", window: int | None = None):

@@ -397,22 +397,30 @@ def test_stream_with_tracks_and_the_step_filter_is_step_and_an_early_stop_keeps_
         for x, y in zip(want, got, strict=True):
             np.testing.assert_array_equal(x.T_world_cam, y.T_world_cam)
             assert x.step_length_raw == y.step_length_raw
-        b.reset()
-        for k, _ in b.stream(zip(imgs[:6], ts[:6], strict=True)):
-            if k == 1:
-                break  # frames 0-2 processed, frame 3 read ahead
-        a.reset()
-        for im, t in zip(imgs[:3], ts[:3], strict=True):
-            a.step(im, timestamp=t)
-        x, y = a.step(imgs[6], timestamp=ts[6]), b.step(imgs[6], timestamp=ts[6])
-        assert x.tracks["used"] > 0 and x.tracks["used"] == y.tracks["used"]
-        np.testing.assert_array_equal(x.T_world_cam, y.T_world_cam)
+        for x, y in _stop_early_then_step(a, b, imgs, ts, 3, [6]):
+            assert x.tracks["used"] > 0 and x.tracks["used"] == y.tracks["used"]
+            np.testing.assert_array_equal(x.T_world_cam, y.T_world_cam)
+
+
+def _stop_early_then_step(a, b, imgs, ts, processed: int, then: list[int]):
+    """``b`` streams the first frames and its consumer stops once
+    ``processed`` of them are in its chain (the next one read ahead and
+    dropped); ``a`` steps the same ``processed`` frames; then both step the
+    frames ``then``: the pairs of their results."""
+    b.reset()
+    for k, _ in b.stream(zip(imgs[: processed + 3], ts[: processed + 3], strict=True)):
+        if k == processed - 2:
+            break  # frames 0 .. processed - 1 in the chain, the next one read ahead
+    a.reset()
+    for im, t in zip(imgs[:processed], ts[:processed], strict=True):
+        a.step(im, timestamp=t)
+    return [(a.step(imgs[i], timestamp=ts[i]), b.step(imgs[i], timestamp=ts[i])) for i in then]
 
 
 def test_the_window_depth_in_the_stream_is_steps_and_an_early_stop_keeps_its_frames():
     """With the window depth on (``window_frames`` 3 and at any angle to the
-    optical axis, so that 12 frames can use it): the lookahead feed gives step()'s poses to the bit and uses the
-    window on the same frames; a consumer that stops early leaves the
+    optical axis, so that 12 frames can use it): the lookahead feed gives
+    step()'s poses to the bit and uses the window on the same frames; a consumer that stops early leaves the
     window's frames as step() would have them (the frame read ahead is not
     among them), so both go on alike. ``window_frames`` 0 uses none."""
     cam = SimCamera("room", "real:fr2_desk", n_frames=13, width=448, height=252, seed=31)
@@ -427,15 +435,7 @@ def test_the_window_depth_in_the_stream_is_steps_and_an_early_stop_keeps_its_fra
         assert not any(used[:4]) and sum(bool(u) for u in used) >= 3 and a.stats["track_window_depth"] >= 3
         for x, y in zip(want, got, strict=True):
             np.testing.assert_array_equal(x.T_world_cam, y.T_world_cam)
-        b.reset()
-        for k, _ in b.stream(zip(imgs[:9], ts[:9], strict=True)):
-            if k == 5:
-                break  # frames 0-6 processed, frame 7 read ahead
-        a.reset()
-        for im, t in zip(imgs[:7], ts[:7], strict=True):
-            a.step(im, timestamp=t)
-        for im, t in zip(imgs[9:], ts[9:], strict=True):
-            x, y = a.step(im, timestamp=t), b.step(im, timestamp=t)
+        for x, y in _stop_early_then_step(a, b, imgs, ts, 7, [9, 10, 11, 12]):
             assert x.tracks["window_points"] == y.tracks["window_points"] > 0
             np.testing.assert_array_equal(x.T_world_cam, y.T_world_cam)
     with StreamingReconstructor(DEFAULT, track_refine=TrackConfig(window_frames=0)) as c:
