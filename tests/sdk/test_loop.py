@@ -446,4 +446,6 @@ def test_loop_closure_on_real_footage_that_revisits(tmp_path, shared_dir):
         # false pairs are 12-84 deg off: measured)
         assert _true_revisit(T_gt, e["frame_i"], e["frame_j"], e["T_j_i"], max_dist=0.5, max_rot_err_deg=8.0), e
     ev = s["eval"]
-    assert ev["model_loop_closed"]["ate_rmse"] < 0.9 * ev["model"]["ate_rmse"], ev
+    # measured: 0.194 -> 0.124-0.175 m over four runs (the worker's timing varies; the window depth's
+    # odometry leaves the loops less to correct than the 0.430 -> 0.174 of --track-window 0)
+    assert ev["model_loop_closed"]["ate_rmse"] < 0.95 * ev["model"]["ate_rmse"], ev
