@@ -17,6 +17,7 @@ import time
 
 import numpy as np
 from abot_edge.reconstructor import StreamingReconstructor, lookahead_threads
+from abot_edge.tracks import WINDOW_FRAMES
 
 
 def rss_mb() -> float:
@@ -187,7 +188,7 @@ def run_pipeline_bench(
     fps_in: float = 30.0,
     lookahead: bool = False,
     track_direction: str = "tracks",
-    track_window: int | None = None,
+    track_window: int = WINDOW_FRAMES,
 ) -> dict:
     """``run``'s pipeline as a user runs it, source decoding excluded: the
     frames are made beforehand at the camera's size (640x480, fitted by the
@@ -201,16 +202,15 @@ def run_pipeline_bench(
     frames go through ``StreamingReconstructor.stream`` (``step`` then is the
     wait for each result), at ``reconstructor.lookahead_threads`` unless
     ``threads`` says otherwise. ``track_direction``, ``track_window``: ``run
-    --track-direction``, ``--track-window`` (None: the default)."""
+    --track-direction``, ``--track-window``."""
     import tempfile
     from pathlib import Path
 
     from abot_edge.mapping import MapInserter, VoxelMap
-    from abot_edge.tracks import WINDOW_FRAMES, track_setting
+    from abot_edge.tracks import track_setting
     from abot_edge.writers import TrajectoryWriter
 
-    window = WINDOW_FRAMES if track_window is None else track_window
-    tracks = track_setting("direction", direction=track_direction, window=window)
+    tracks = track_setting("direction", direction=track_direction, window=track_window)
     rec = StreamingReconstructor(
         model_dir,
         provider=provider,

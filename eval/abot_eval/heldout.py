@@ -17,6 +17,10 @@ from abot_edge.tracks import WINDOW_FRAMES, track_setting
 from abot_eval.metrics import constant_velocity, evaluate
 from abot_sim import SimCamera
 
+# the reconstructor's counts of what the track correction did, reported per sequence / recording: the frames
+# it fell back on, was anchored by PnP on, took the tracks' direction on, lifted on the window's depth
+TRACK_COUNTS = ("track_fallbacks", "track_anchored", "track_direction_from_tracks", "track_window_depth")
+
 HELDOUT_SEED_BASE = 1_000_000
 TRAIN_SEEDS = (500_000, 1_000_000)  # the default's clips (models/MODEL_CARD.md)
 HELDOUT = (
@@ -239,15 +243,11 @@ def evaluate_sequence(
         T_est = np.stack(T_est)
         fps_ms = rec.graph_latency_ms()
         units = rec.package.units
-        fallbacks, anchored = rec.stats["track_fallbacks"], rec.stats["track_anchored"]
-        from_tracks, window = rec.stats["track_direction_from_tracks"], rec.stats["track_window_depth"]
+        counts = {k: int(rec.stats[k]) for k in TRACK_COUNTS}
     keep = ("ate_rmse", "rpe_t", "rpe_r", "scale")
     row = {"scene": scene, "trajectory": traj, "seed": seed, "frames": n_frames, "fps": fps, "latency_ms": fps_ms}
     if track_refine:
-        row["track_fallbacks"] = fallbacks
-        row["track_anchored"] = anchored
-        row["track_direction_from_tracks"] = from_tracks
-        row["track_window_depth"] = window
+        row.update(counts)
     for name, T in (("model", T_est), ("constant_velocity", constant_velocity(T_gt))) + (
         (("classical_vo", classical_vo(images, cam.K)),) if vo else ()
     ):

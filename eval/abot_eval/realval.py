@@ -19,15 +19,12 @@ from abot_edge import StreamingReconstructor
 from abot_edge.tracks import WINDOW_FRAMES, track_setting
 from abot_eval.metrics import constant_velocity, evaluate
 
-from .heldout import classical_vo, pose_response
+from .heldout import TRACK_COUNTS, classical_vo, pose_response
 
 log = logging.getLogger(__name__)
 STILL_SPREAD_M = 0.02  # a true path that stays within this of its start is a still camera
 KEEP = ("ate_rmse", "rpe_t", "rpe_r", "scale")
 METHODS = ("model", "pipeline", "constant_velocity", "classical_vo")
-
-
-TRACK_COUNTS = ("track_fallbacks", "track_anchored", "track_direction_from_tracks", "track_window_depth")
 
 
 def _stream(
