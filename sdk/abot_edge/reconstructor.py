@@ -25,7 +25,7 @@ from .runtime import RuntimeConfig, make_session
 from .se3 import PoseChain, inv_T, make_T, so3_exp, svd_orthogonalize, transform_points
 from .source import Frame
 from .stepfilter import DEFAULT_TAU_S, StepLengthFilter
-from .tracks import TrackConfig, refine_step, to_gray_u8, window_tracks
+from .tracks import TrackConfig, klt_back, klt_tracks, off_axis_deg, refine_step, to_gray_u8
 
 log = logging.getLogger(__name__)
 
@@ -405,7 +405,7 @@ class StreamingReconstructor:
             raise InputError("step() while stream() is running: one frame feed at a time")
         frame, gray = self._admit(image, timestamp)
         slot = self.index % 2
-        klt = self._submit_tracks(gray)
+        klt = self._submit_back(self._submit_tracks(gray))
         lat = {"encoder": self._encode(frame, slot, first=self.index == 0)}
         cur, T_prev_cur, dw, ds = self._decode(slot, lat)
         res, want = self._pose(T_prev_cur, dw, ds, slot, gray, klt, frame, timestamp, lat, dense)
@@ -485,6 +485,7 @@ class StreamingReconstructor:
                 if item is None:
                     break
                 tag, ts, frame, gray, slot, klt, enc_ms = item
+                klt = self._submit_back(klt)  # the previous frame's pose is in the chain now
                 last = (gray, ts if ts is not None else last[1])
                 nxt = enc_pool.submit(encode_next)
                 lat = {"encoder": enc_ms}
@@ -538,19 +539,39 @@ class StreamingReconstructor:
 
     def _submit_tracks(self, gray):
         """Start the KLT tracks from the previous admitted frame to this one
-        on the tracks' thread (None on the first frame and after a reset),
-        with the previous frame's corners tracked back ``window_frames``
-        frames where the stream has them."""
+        on the tracks' thread (None on the first frame and after a reset):
+        ``(tracks' future, previous track image, the one window_frames before
+        it or None, scale)`` for ``_submit_back``."""
         klt = None
         if gray is not None and self._gray_prev is not None:
             k = gray.shape[0] // self.H
             K = self.track_cfg.window_frames
             old = self._gray_back[-(K + 1)] if K and len(self._gray_back) >= K + 1 else None
-            klt = self._track_pool.submit(window_tracks, old, self._gray_prev, gray, self.track_cfg, k)
+            fwd = self._track_pool.submit(klt_tracks, self._gray_prev, gray, self.track_cfg, k)
+            klt = (fwd, self._gray_prev, old, k)
         self._gray_prev = gray
         if gray is not None and self._gray_back.maxlen:
             self._gray_back.append(gray)
         return klt
+
+    def _submit_back(self, klt):
+        """Once the previous frame's pose is in the chain: where the camera
+        moved at least ``window_min_angle_deg`` off its axis over the window,
+        the previous frame's corners tracked back ``window_frames`` frames on
+        the tracks' thread after its tracks (forwards nothing is tracked back:
+        the solve would not use it). -> ``(tracks' future, back future or
+        None, T_old_prev)``."""
+        if klt is None:
+            return None
+        fwd, g_prev, old, k = klt
+        if old is None or len(self._pose_back) < self._pose_back.maxlen:
+            return fwd, None, None
+        T_op = inv_T(self._pose_back[0]) @ self._pose_back[-1]
+        if off_axis_deg(T_op[:3, 3]) < self.track_cfg.window_min_angle_deg:
+            return fwd, None, None
+        cfg = self.track_cfg
+        back = self._track_pool.submit(lambda: klt_back(g_prev, old, fwd.result()[0], cfg, k))
+        return fwd, back, T_op
 
     def _encode(self, frame: np.ndarray, slot: int, first: bool) -> float:
         """The encoder on ``frame`` into token slot ``slot``; -> its ms."""
@@ -672,14 +693,13 @@ class StreamingReconstructor:
         """The model's step refined by the KLT tracks (tracked beside the
         graphs: ``klt``), with the previous frame's depth and focal."""
         t0 = time.perf_counter()
-        tracks, back = klt.result() if klt is not None else (None, None)  # waits only when the graphs were quicker
+        fwd, back, T_op = klt if klt is not None else (None, None, None)
+        tracks = fwd.result() if fwd is not None else None  # waits only when the graphs were quicker
+        window = (*back.result(), T_op) if back is not None else None
         track_info = None
         if T_prev_cur is not None and self._track_prev is not None:
             g_prev, z_prev, f_prev = self._track_prev
             T_model = T_prev_cur
-            window = None
-            if back is not None and len(self._pose_back) == self._pose_back.maxlen:
-                window = (*back, inv_T(self._pose_back[0]) @ self._pose_back[-1])
             T_prev_cur, track_info = refine_step(g_prev, gray, z_prev, f_prev, T_model, self.track_cfg, tracks, window)
             track_info.update(T_model=T_model, focal_px=f_prev)
             self.stats["track_fallbacks"] += int(track_info["used"] == 0)

@@ -276,17 +276,7 @@ def klt_back(
     return _to_input(p1.reshape(-1, 2), scale), st.ravel() == 1
 
 
-def window_tracks(
-    gray_old: np.ndarray | None, gray_prev: np.ndarray, gray_cur: np.ndarray, cfg: TrackConfig, scale: int = 1
-):
-    """``klt_tracks(gray_prev, gray_cur)`` and, where there is an older frame
-    ``gray_old`` (``window_frames`` before ``gray_prev``), its corners
-    tracked back into it (``klt_back``; else None): ``((a, b), back)``."""
-    a, b = klt_tracks(gray_prev, gray_cur, cfg, scale)
-    return (a, b), (klt_back(gray_prev, gray_old, a, cfg, scale) if gray_old is not None else None)
-
-
-def _off_axis_deg(t: np.ndarray) -> float:
+def off_axis_deg(t: np.ndarray) -> float:
     """The angle (deg) between a camera's motion ``t`` and its optical axis,
     forwards or backwards (0 for no motion)."""
     n = float(np.linalg.norm(t))
@@ -525,7 +515,7 @@ def refine_step(
         cv2.INTER_LINEAR,
     ).ravel()
     rel = np.full(len(z), cfg.depth_rel)
-    if window is not None and _off_axis_deg(window[2][:3, 3]) >= cfg.window_min_angle_deg:
+    if window is not None and off_axis_deg(window[2][:3, 3]) >= cfg.window_min_angle_deg:
         z_w, rel_w, good = window_depth(a, *window, K, z, cfg)
         if good.sum() >= cfg.window_min_points:
             z, rel = np.where(good, z_w, z), np.where(good, rel_w, rel)
