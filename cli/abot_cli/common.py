@@ -84,14 +84,27 @@ def check_track_window(frames: int) -> int:
     return _track_option("--track-window", "window_frames", frames)
 
 
-def track_mode(mode: str | None, scale: int = 1, direction: str = "tracks", window: int | None = None):
-    """``--track-refine``, ``--track-scale``, ``--track-direction`` and
-    ``--track-window`` -> the reconstructor's ``track_refine``
-    (``abot_edge.tracks.track_setting``; None for off)."""
+def check_window_scale(tau_s: float, window: int | None = None) -> float:
+    """``--window-scale`` as told (with ``--track-window``), or a clear error."""
+    from abot_edge.tracks import WINDOW_FRAMES, TrackConfig
+
+    try:
+        TrackConfig(window_frames=WINDOW_FRAMES if window is None else window, window_scale_tau_s=tau_s)
+    except ValueError as e:
+        raise AbotEdgeError(f"--window-scale {tau_s}: {e}") from None
+    return float(tau_s)
+
+
+def track_mode(
+    mode: str | None, scale: int = 1, direction: str = "tracks", window: int | None = None, window_scale: float = 0.0
+):
+    """``--track-refine``, ``--track-scale``, ``--track-direction``,
+    ``--track-window`` and ``--window-scale`` -> the reconstructor's
+    ``track_refine`` (``abot_edge.tracks.track_setting``; None for off)."""
     from abot_edge.tracks import WINDOW_FRAMES, track_setting
 
     window = WINDOW_FRAMES if window is None else check_track_window(window)
-    return track_setting(mode, check_track_scale(scale), direction, window)
+    return track_setting(mode, check_track_scale(scale), direction, window, check_window_scale(window_scale, window))
 
 
 def step_smooth(v: float | None, default: float | str | None = None) -> float | str | None:
@@ -113,6 +126,12 @@ def _port_baud(spec: str) -> tuple[str, int]:
     return spec, 115200
 
 
+WINDOW_SCALE_HELP = (
+    "put metres into the step length from the model's depth: where the window depth holds, the ratio of the depth "
+    "the tracked corners triangulate with the trajectory's own poses to the model's depth sets a gain on every "
+    "step length, followed with this time constant (s); needs the step filter and --track-window > 0 "
+    "(docs/evaluation.md)"
+)
 STEP_SMOOTH_HELP = (
     "time constant (s) of the step-length filter: each step keeps its direction, its length follows the "
     "filtered speed (abot_edge.stepfilter; 0: off; see models/MODEL_CARD.md)"

@@ -10,7 +10,15 @@ from abot_edge.errors import AbotEdgeError, InputError
 from abot_edge.tracks import DIRECTIONS, WINDOW_FRAMES
 from abot_edge.tracks import MODES as TRACK_MODES
 
-from .common import STEP_SMOOTH_HELP, check_track_scale, check_track_window, step_smooth, track_mode
+from .common import (
+    STEP_SMOOTH_HELP,
+    WINDOW_SCALE_HELP,
+    check_track_scale,
+    check_track_window,
+    check_window_scale,
+    step_smooth,
+    track_mode,
+)
 
 
 def _emit(res: dict, out: str | None) -> int:
@@ -49,6 +57,7 @@ def cmd_heldout(args) -> int:
         track_scale=check_track_scale(args.track_scale),
         track_direction=args.track_direction,
         track_window=check_track_window(args.track_window),
+        window_scale=check_window_scale(args.window_scale, args.track_window),
         step_smooth_s=step_smooth(args.step_smooth),
         camera=_camera(args.camera),
         **({"seed_base": args.seed_base} if args.seed_base is not None else {}),
@@ -75,6 +84,7 @@ def cmd_validate(args) -> int:
     try:
         kw = {"track_scale": scale, "track_direction": args.track_direction}
         kw["track_window"] = check_track_window(args.track_window)
+        kw["window_scale"] = check_window_scale(args.window_scale, kw["track_window"])
         res = validate(args.model, recs, vo=not args.no_vo, progress=progress, **kw)
     except ValueError as e:
         raise AbotEdgeError(f"validate: {e}") from None
@@ -248,6 +258,7 @@ def add_commands(sub) -> None:
     ho.add_argument("--track-scale", type=int, default=1, metavar="N", help=TRACK_SCALE_HELP)
     ho.add_argument("--track-direction", default="tracks", choices=DIRECTIONS, help=TRACK_DIRECTION_HELP)
     ho.add_argument("--track-window", type=int, default=WINDOW_FRAMES, metavar="N", help=TRACK_WINDOW_HELP)
+    ho.add_argument("--window-scale", type=float, default=0.0, metavar="S", help=WINDOW_SCALE_HELP + " (default off)")
     ho.add_argument("--step-smooth", type=float, default=None, help=STEP_SMOOTH_HELP + " (default off)")
     ho.add_argument(
         "--sequences",
@@ -344,6 +355,9 @@ def add_commands(sub) -> None:
     )
     va.add_argument(
         "--track-window", type=int, default=WINDOW_FRAMES, metavar="N", help="in the pipeline, " + TRACK_WINDOW_HELP
+    )
+    va.add_argument(
+        "--window-scale", type=float, default=0.0, metavar="S", help="in the pipeline, " + WINDOW_SCALE_HELP
     )
     va.add_argument("--out", default=None, help="write the JSON report here too")
     va.set_defaults(fn=cmd_validate)

@@ -18,6 +18,7 @@ from abot_edge.tracks import MODES as TRACK_MODES
 
 from .common import (
     STEP_SMOOTH_HELP,
+    WINDOW_SCALE_HELP,
     _need_export,
     _peak_rss_mb,
     _port_baud,
@@ -71,6 +72,7 @@ def run_stream(
     track_scale: int = 1,
     track_direction: str = "tracks",
     track_window: int | None = None,
+    window_scale: float = 0.0,
     step_smooth: float | None = None,
     max_frames: int | None = None,
     stride: int = 1,
@@ -118,7 +120,7 @@ def run_stream(
     load_package(model, verify_checksums=False)  # a bad package is the first error, before the source's
     source = open_source(spec, layout=layout, topic=topic)
     ahead = lookahead == "on" or (lookahead == "auto" and not getattr(source, "live", False))
-    tracks = track_mode(track_refine, track_scale, track_direction, track_window)
+    tracks = track_mode(track_refine, track_scale, track_direction, track_window, window_scale)
     rec = StreamingReconstructor(
         model,
         provider=provider,
@@ -249,6 +251,9 @@ def run_stream(
             "track_anchored": rec.stats["track_anchored"],  # solved from the tracks' PnP: a wide baseline
             "track_direction_from_tracks": rec.stats["track_direction_from_tracks"],  # the model's direction replaced
             "track_window_depth": rec.stats["track_window_depth"],  # lifted on depth triangulated over the window
+            "window_scale_s": rec.track_cfg.window_scale_tau_s if rec.track_cfg is not None else None,
+            # the gain the window's depth put on the model's step length (None: never measured or off)
+            "window_scale_gain": rec.window_scale_gain(),
             "step_smooth_s": rec.step_filter.tau_s if rec.step_filter is not None else None,
             "lookahead": ahead,  # frames fed through stream(): the next one encoded beside this one
             "frames": traj.n,  # written to the trajectory files (a frame interrupted mid-step is not)
@@ -372,6 +377,7 @@ RUN_OPTIONS = (
     "track_scale",
     "track_direction",
     "track_window",
+    "window_scale",
     "step_smooth",
     "max_frames",
     "stride",
@@ -545,6 +551,13 @@ def add_commands(sub) -> None:
         help="lift the tracked corners on the depth they triangulate with the frame N before the previous one and "
         f"the trajectory's poses between them, where enough do (default {WINDOW_FRAMES}, the model's KV window; "
         "0: the model's depth only; docs/evaluation.md)",
+    )
+    r.add_argument(
+        "--window-scale",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help=WINDOW_SCALE_HELP + " (default 0: the model's own step length)",
     )
     r.add_argument(
         "--step-smooth",

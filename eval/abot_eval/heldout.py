@@ -209,6 +209,7 @@ def evaluate_sequence(
     track_scale: int = 1,
     track_direction: str = "tracks",
     track_window: int = WINDOW_FRAMES,
+    window_scale: float = 0.0,
 ) -> dict:
     """One held-out sequence (``fps``: the camera's rate; the published
     table is at 15; ``width``, ``height``, ``fov_deg``: the simulated camera,
@@ -216,7 +217,9 @@ def evaluate_sequence(
     ``recon_every=n`` also scores the dense points of every n-th frame
     (rendered at the package resolution so pixels correspond).
     ``track_refine``: the SDK's track refinement mode (None: off) at
-    ``track_scale`` (``TrackConfig.max_scale``); ``step_smooth_s``: the SDK's
+    ``track_scale`` (``TrackConfig.max_scale``), ``track_direction``,
+    ``track_window`` and ``window_scale`` (``TrackConfig.direction``,
+    ``window_frames``, ``window_scale_tau_s``); ``step_smooth_s``: the SDK's
     step-length filter (None: off)."""
     if recon_every:
         pkg = load_package(model_dir)
@@ -231,7 +234,7 @@ def evaluate_sequence(
         pose_only=not recon_every,
         dense_every=max(1, recon_every),
         refiner=refiner,
-        track_refine=track_setting(track_refine, track_scale, track_direction, track_window),
+        track_refine=track_setting(track_refine, track_scale, track_direction, track_window, window_scale),
         step_smooth_s=step_smooth_s,
     ) as rec:
         T_est = []
@@ -306,6 +309,7 @@ def heldout_table(
     track_scale: int = 1,
     track_direction: str = "tracks",
     track_window: int = WINDOW_FRAMES,
+    window_scale: float = 0.0,
 ) -> dict:
     """Sequence ``k``'s seed ``s`` is ``seed_base + 100 k + s``; the published
     table is the default ``sequences`` from ``HELDOUT_SEED_BASE``. ``camera``:
@@ -333,6 +337,7 @@ def heldout_table(
                     track_scale=track_scale,
                     track_direction=track_direction,
                     track_window=track_window,
+                    window_scale=window_scale,
                     **({"width": camera[0], "height": camera[1], "fov_deg": camera[2]} if camera else {}),
                 )
             )
@@ -366,6 +371,7 @@ def heldout_table(
         "track_scale": track_scale if track_refine else None,
         "track_direction": track_direction if track_refine else None,
         "track_window": track_window if track_refine else None,
+        "window_scale": window_scale if track_refine else None,
         "step_smooth_s": step_smooth_s,
         "seed_base": seed_base,
         "camera": list(camera) if camera else None,

@@ -35,19 +35,23 @@ def _stream(
     track_scale: int = 1,
     track_direction: str = "tracks",
     track_window: int = WINDOW_FRAMES,
+    window_scale: float = 0.0,
 ) -> tuple[np.ndarray, dict]:
     """The poses ``[N, 4, 4]`` of the model alone or of ``run``'s pipeline,
     and the pipeline's ``TRACK_COUNTS`` (frames the tracks fell back on, were
-    anchored by PnP, set the direction, were lifted on the window's depth;
-    empty for the model alone)."""
+    anchored by PnP, set the direction, were lifted on the window's depth)
+    with the gain the window's scale ended on (None: off or never measured);
+    empty for the model alone."""
     if pipeline:
-        tracks = track_setting("direction", track_scale, track_direction, track_window)
+        tracks = track_setting("direction", track_scale, track_direction, track_window, window_scale)
         kw = {"track_refine": tracks, "step_smooth_s": "auto"}
     else:
         kw = {"track_refine": None}
     with StreamingReconstructor(model_dir, pose_only=not pipeline, **kw) as rec:
         T = np.stack([rec.step(img, timestamp=float(ti)).T_world_cam for img, ti in zip(images, t, strict=True)])
-        return T, ({k: int(rec.stats[k]) for k in TRACK_COUNTS} if pipeline else {})
+        if not pipeline:
+            return T, {}
+        return T, {**{k: int(rec.stats[k]) for k in TRACK_COUNTS}, "window_scale_gain": rec.window_scale_gain()}
 
 
 def wander(T: np.ndarray) -> dict:
@@ -68,6 +72,7 @@ def validate_recording(
     track_scale: int = 1,
     track_direction: str = "tracks",
     track_window: int = WINDOW_FRAMES,
+    window_scale: float = 0.0,
 ) -> dict:
     """One recording ``DIR[@A:B]``: every method's Sim(3) ATE / RPE_t / RPE_r
     (gap 1) and scale, or for a still camera how far each wanders."""
@@ -88,7 +93,8 @@ def validate_recording(
     t = seq.t_ns[idx] * 1e-9
     T_gt = seq.poses[idx]
     est = {"model": _stream(model_dir, imgs, t, False)[0]}
-    est["pipeline"], counts = _stream(model_dir, imgs, t, True, track_scale, track_direction, track_window)
+    kw = {"track_window": track_window, "window_scale": window_scale}
+    est["pipeline"], counts = _stream(model_dir, imgs, t, True, track_scale, track_direction, **kw)
     est["constant_velocity"] = constant_velocity(T_gt)
     if vo:
         est["classical_vo"] = classical_vo(imgs, seq.K_px)
@@ -127,14 +133,17 @@ def validate(
     track_scale: int = 1,
     track_direction: str = "tracks",
     track_window: int = WINDOW_FRAMES,
+    window_scale: float = 0.0,
 ) -> dict:
     """Every ``(name, spec)`` recording; ``targets`` says which of the
     project's bars each moving recording meets. ``track_scale``,
-    ``track_direction``, ``track_window``: the pipeline's
-    ``TrackConfig.max_scale``, ``direction`` and ``window_frames``."""
+    ``track_direction``, ``track_window``, ``window_scale``: the pipeline's
+    ``TrackConfig.max_scale``, ``direction``, ``window_frames`` and
+    ``window_scale_tau_s``."""
     rows = []
+    kw = {"track_window": track_window, "window_scale": window_scale}
     for name, spec in recordings:
-        rows.append(validate_recording(model_dir, spec, name, vo, track_scale, track_direction, track_window))
+        rows.append(validate_recording(model_dir, spec, name, vo, track_scale, track_direction, **kw))
         if progress is not None:
             progress(rows[-1])
     return {
@@ -142,6 +151,7 @@ def validate(
         "track_scale": track_scale,
         "track_direction": track_direction,
         "track_window": track_window,
+        "window_scale": window_scale,
         "recordings": rows,
         "targets": targets(rows),
     }

@@ -224,6 +224,8 @@ class StreamingReconstructor:
             own = self.package.step_smooth_s
             step_smooth_s = DEFAULT_TAU_S if own is None else own
         self.step_filter = StepLengthFilter(step_smooth_s) if step_smooth_s else None
+        if track_refine is not None and track_refine.window_scale_tau_s > 0 and self.step_filter is None:
+            raise InputError("the window's scale (window_scale_tau_s) is a gain in the step filter: set step_smooth_s")
         self.rc = RuntimeConfig(provider=provider, threads=threads, fallback_to_cpu=fallback_to_cpu)
         self.pose_only = pose_only
         self.dense_every = dense_every
@@ -304,6 +306,7 @@ class StreamingReconstructor:
         k = self.track_cfg.window_frames if self.track_cfg is not None else 0
         self._gray_back: deque = deque(maxlen=k + 2 if k else 0)
         self._pose_back: deque = deque(maxlen=k + 1 if k else 0)
+        self._gain_back: deque = deque(maxlen=k if k else 1)  # the step filter's log gain on the window's steps
         # KLT of frame n-1 -> n runs on this thread while the graphs run (OpenCV
         # and onnxruntime release the GIL). On 2 cores the sessions keep both
         # threads: 36.9 fps for the whole pipeline against 34.1 with one
@@ -339,6 +342,7 @@ class StreamingReconstructor:
         self._gray_prev = None
         self._gray_back.clear()
         self._pose_back.clear()
+        self._gain_back.clear()
         self._last_ts = self._admit_ts = None
         self._last_size = None
         self.index = 0
@@ -362,6 +366,14 @@ class StreamingReconstructor:
             if b is not None:
                 b.ms_total, b.calls = 0.0, 0
         self._track_ms, self._track_calls = 0.0, 0
+
+    def window_scale_gain(self) -> float | None:
+        """The gain the window depth has put on the model's step length
+        (``TrackConfig.window_scale_tau_s``), None before its first
+        measurement or where it is off."""
+        f = self.step_filter
+        on = self.track_cfg is not None and self.track_cfg.window_scale_tau_s > 0
+        return float(np.exp(f.log_gain)) if on and f is not None and f.gain_measured else None
 
     def graph_latency_ms(self) -> dict[str, float]:
         out = {}
@@ -559,8 +571,8 @@ class StreamingReconstructor:
         moved at least ``window_min_angle_deg`` off its axis over the window,
         the previous frame's corners tracked back ``window_frames`` frames on
         the tracks' thread after its tracks (forwards nothing is tracked back:
-        the solve would not use it). -> ``(tracks' future, back future or
-        None, T_old_prev)``."""
+        neither the solve nor the window's scale would use it). ->
+        ``(tracks' future, back future or None, T_old_prev)``."""
         if klt is None:
             return None
         fwd, g_prev, old, k = klt
@@ -721,7 +733,11 @@ class StreamingReconstructor:
         shrink = float(info.get("length_scale", 1.0))
         before = float(info.get("step_before_check_m", length))  # a zero factor leaves no length to divide
         dt = timestamp - self._last_ts if timestamp is not None and self._last_ts is not None else None
+        tau = self.track_cfg.window_scale_tau_s if self.track_cfg is not None else 0.0
+        if tau > 0 and "window_scale" in info and self._gain_back:
+            self.step_filter.rescale(info["window_scale"], dt, tau, float(np.mean(self._gain_back)))
         smooth = self.step_filter.update(before, dt)
+        self._gain_back.append(self.step_filter.log_gain)
         if length > 0:
             T = T.copy()
             T[:3, 3] *= smooth * shrink / length

@@ -21,6 +21,13 @@ check (``tracks.TrackConfig``) shrinks the step *after* it (the filter sees
 the length before that factor), so a stop shows at once and the speed it had
 is what the filter remembers when the camera moves on.
 
+A gain on every length (``rescale``, off unless the window's scale is on:
+``tracks.TrackConfig.window_scale_tau_s``): the model's step length is a
+prior near its training speeds, off by a factor on footage unlike them
+(real handheld steps 4x too long); where the depth triangulated over the
+model's window measures that factor, the gain takes it out. It is a bias of
+the model, kept apart from the filtered speed.
+
 The price is lag: after a real change of speed the length follows with the
 time constant ``tau_s``. ``tau_s`` was chosen on validation sequences; what
 it does on held-out, recorded and varied-speed motion is in the model card.
@@ -49,9 +56,29 @@ class StepLengthFilter:
             raise ValueError(f"{fps=} must be > 0")
         self.tau_s, self.clip_log, self.fps = float(tau_s), float(clip_log), float(fps)
         self.log_speed: float | None = None
+        self.log_gain, self.gain_measured = 0.0, False
 
     def reset(self) -> None:
         self.log_speed = None
+        self.log_gain, self.gain_measured = 0.0, False
+
+    def rescale(self, ratio: float, dt: float | None, tau_s: float, log_gain_then: float) -> None:
+        """A measurement that the lengths given out lately, at the gain
+        ``exp(log_gain_then)``, were ``ratio`` times too long: the gain on
+        every length from now on moves towards ``exp(log_gain_then) / ratio``
+        with the time constant ``tau_s`` (the first measurement sets it; at
+        most ``clip_log`` a frame after that). A bias the model's step
+        carries, not its speed: the filter's speed stays the model's."""
+        if not (ratio > 0 and math.isfinite(ratio)):
+            return
+        if dt is None or not (dt > 0 and math.isfinite(dt)):
+            dt = 1.0 / self.fps
+        target = log_gain_then - math.log(ratio)
+        if not self.gain_measured:
+            self.log_gain, self.gain_measured = target, True
+            return
+        g = 1.0 - math.exp(-dt / tau_s)
+        self.log_gain += g * min(max(target - self.log_gain, -self.clip_log), self.clip_log)
 
     def update(self, length: float, dt: float | None) -> float:
         """One step of ``length`` over ``dt`` seconds (None: ``1 / fps``) ->
@@ -64,4 +91,4 @@ class StepLengthFilter:
         else:
             g = 1.0 - math.exp(-dt / self.tau_s)
             self.log_speed += g * min(max(z - self.log_speed, -self.clip_log), self.clip_log)
-        return math.exp(self.log_speed) * dt
+        return math.exp(self.log_speed + self.log_gain) * dt

@@ -73,7 +73,9 @@ walking robot) the corners near the focus of expansion have no parallax,
 the trajectory's degree of error moves that point by more pixels than the
 rest triangulate with, and the model's forward direction is right: there
 it stays off (measured on the simulator's drives and walks, where the
-window cost RPE_t; docs/evaluation.md). numpy + OpenCV only.
+window cost RPE_t; docs/evaluation.md). The same triangulation can also
+give the step length metres: ``TrackConfig.window_scale_tau_s`` (off by
+default). numpy + OpenCV only.
 """
 
 from __future__ import annotations
@@ -138,7 +140,18 @@ class TrackConfig:
     noise, reprojects within twice that, and is within ``window_ratio`` of
     the model's depth after the median scale; used where at least
     ``window_min_points`` corners hold it and the motion between the two
-    frames is at least ``window_min_angle_deg`` off the optical axis."""
+    frames is at least ``window_min_angle_deg`` off the optical axis.
+
+    ``window_scale_tau_s`` (0: off, the default): metres for the step length
+    from the model's depth. Where the solve lifts the corners on the window
+    depth (the same gate: sideways motion only), the median ratio of the
+    depth they triangulate with the trajectory's poses to the model's depth
+    says how many times too long the trajectory's steps over the window were; the
+    step filter (``stepfilter.StepLengthFilter.rescale``) puts the inverse
+    on every step length from then on, set by the first measurement and
+    followed with this time constant. The metres are then the model depth's
+    (docs/evaluation.md: 7-Scenes' steps 4x too long -> within 0.8-1.9x;
+    in a simulated room, where the model's depth is 1.65x too near, 0.6x)."""
 
     mode: str = "direction"
     max_corners: int = 400
@@ -172,6 +185,7 @@ class TrackConfig:
     window_ratio: float = 3.0
     window_min_points: int = 30
     window_min_angle_deg: float = 30.0
+    window_scale_tau_s: float = 0.0
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -182,6 +196,10 @@ class TrackConfig:
             raise ValueError(f"max_scale={self.max_scale!r} must be an integer from 1 to 8")
         if not (isinstance(self.window_frames, int) and 0 <= self.window_frames <= 64):
             raise ValueError(f"window_frames={self.window_frames!r} must be an integer from 0 (off) to 64")
+        if not (np.isfinite(self.window_scale_tau_s) and self.window_scale_tau_s >= 0):
+            raise ValueError(f"window_scale_tau_s={self.window_scale_tau_s!r} must be seconds >= 0 (0: off)")
+        if self.window_scale_tau_s > 0 and self.window_frames == 0:
+            raise ValueError("window_scale_tau_s needs the window depth (window_frames > 0)")
 
     def scale_for(self, h: int, w: int, H: int, W: int) -> int:
         """The factor over the ``H x W`` model input the tracks of a ``h x w``
@@ -194,17 +212,24 @@ class TrackConfig:
 
 
 def track_setting(
-    mode: str | None, max_scale: int = 1, direction: str = "tracks", window: int = WINDOW_FRAMES
+    mode: str | None,
+    max_scale: int = 1,
+    direction: str = "tracks",
+    window: int = WINDOW_FRAMES,
+    window_scale: float = 0.0,
 ) -> str | TrackConfig | None:
     """The reconstructor's ``track_refine`` for a mode (None / "off": no
     tracks), a track resolution (``TrackConfig.max_scale``), the prior's
-    direction (``TrackConfig.direction``) and the window depth's reach
-    (``TrackConfig.window_frames``, 0: off)."""
+    direction (``TrackConfig.direction``), the window depth's reach
+    (``TrackConfig.window_frames``, 0: off) and the time constant of the
+    step length's gain from it (``TrackConfig.window_scale_tau_s``, 0: off)."""
     if mode in (None, "off"):
         return None
-    if (max_scale, direction, window) == (1, "tracks", WINDOW_FRAMES):
+    if (max_scale, direction, window, window_scale) == (1, "tracks", WINDOW_FRAMES, 0.0):
         return mode
-    return TrackConfig(mode, max_scale=max_scale, direction=direction, window_frames=window)
+    return TrackConfig(
+        mode, max_scale=max_scale, direction=direction, window_frames=window, window_scale_tau_s=float(window_scale)
+    )
 
 
 def to_gray_u8(frame: np.ndarray) -> np.ndarray:
@@ -285,7 +310,7 @@ def off_axis_deg(t: np.ndarray) -> float:
 
 def window_depth(
     a: np.ndarray, a_old: np.ndarray, ok: np.ndarray, T_old_prev: np.ndarray, K: np.ndarray, z_model: np.ndarray, cfg
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
     """The corners ``a`` (previous frame, pixels) triangulated with where they
     were ``window_frames`` back (``a_old``, tracked where ``ok``) and the
     chain's pose between the two frames (``X_old = T_old_prev X_prev``):
@@ -294,9 +319,11 @@ def window_depth(
     standard deviation from ``window_sigma_px`` of track noise, and which
     corners hold it: tracked, in front, at most ``window_depth_rel_max``,
     reprojected within 2 ``window_sigma_px`` and within ``window_ratio`` of
-    the model's depth after the scale. ``(z, rel, good)``, ``[N]`` each;
-    no corner good where fewer than ``window_min_points`` are before the
-    ratio test."""
+    the model's depth after the scale. ``(z, rel, good, scale)``: ``[N]``
+    each and the median ratio of the triangulated depth to the model's (how
+    many times the chain's translation between the two frames is longer than
+    the model's depth makes it; nan where no corner is good); no corner good
+    where fewer than ``window_min_points`` are before the ratio test."""
     n = len(a)
     f = K[0, 0]
     Ki = np.linalg.inv(K)
@@ -318,12 +345,12 @@ def window_depth(
         good = ok & np.isfinite(z) & (z > 0) & np.isfinite(rel) & (rel < cfg.window_depth_rel_max)
         good &= (res < 2 * cfg.window_sigma_px) & np.isfinite(z_model) & (z_model > 1e-3)
     if good.sum() < cfg.window_min_points:
-        return z, rel, np.zeros(n, bool)
+        return z, rel, np.zeros(n, bool), float("nan")
     s = float(np.median(z[good] / z_model[good]))
     with np.errstate(all="ignore"):
         r = z / (s * np.where(good, z_model, 1.0))
         good &= (r > 1 / cfg.window_ratio) & (r < cfg.window_ratio)
-    return z / s, rel, good
+    return z / s, rel, good, s
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -516,10 +543,11 @@ def refine_step(
     ).ravel()
     rel = np.full(len(z), cfg.depth_rel)
     if window is not None and off_axis_deg(window[2][:3, 3]) >= cfg.window_min_angle_deg:
-        z_w, rel_w, good = window_depth(a, *window, K, z, cfg)
+        z_w, rel_w, good, w_scale = window_depth(a, *window, K, z, cfg)
         if good.sum() >= cfg.window_min_points:
             z, rel = np.where(good, z_w, z), np.where(good, rel_w, rel)
             info["window_points"] = int(good.sum())
+            info["window_scale"] = w_scale  # the step filter's to use (TrackConfig.window_scale_tau_s)
     ok = np.isfinite(z) & (z > 1e-3)
     a, b, z, rel = a[ok], b[ok], z[ok].astype(np.float64), rel[ok]
     if len(a) < cfg.min_tracks:

@@ -40,7 +40,8 @@ def test_validate_scores_moving_and_still_recordings(tiny_package, recordings, t
     assert st["still"] and st["gt_spread_m"] == 0.0 and "moved" in st["pipeline"]
     assert set(rep["targets"]["mov"]) >= {"model_beats_cv_rpe_t", "pipeline_beats_vo_ate", "scale_within_0.67_1.5"}
     assert rep["targets"]["still"]["pipeline_still_under_2cm"] == (st["pipeline"]["moved"]["max_m"] < 0.02)
-    assert rep["track_direction"] == "tracks" and rep["track_window"] == 10
+    assert rep["track_direction"] == "tracks" and rep["track_window"] == 10 and rep["window_scale"] == 0
+    assert mov["window_scale_gain"] is None
     # the model's own direction for the pipeline, on every 2nd frame of the recording
     assert (
         main(
@@ -54,7 +55,9 @@ def test_validate_scores_moving_and_still_recordings(tiny_package, recordings, t
                 "--track-direction",
                 "model",
                 "--track-window",
-                "0",
+                "3",
+                "--window-scale",
+                "1",
                 "--out",
                 str(out),
             ]
@@ -64,7 +67,9 @@ def test_validate_scores_moving_and_still_recordings(tiny_package, recordings, t
     rep = json.loads(out.read_text())
     assert rep["track_direction"] == "model" and rep["recordings"][0]["frames"] == 5
     assert rep["recordings"][0]["track_direction_from_tracks"] == 0
-    assert rep["track_window"] == 0 and rep["recordings"][0]["track_window_depth"] == 0
+    assert rep["track_window"] == 3 and rep["window_scale"] == 1
+    w = rep["recordings"][0]
+    assert (w["window_scale_gain"] is None) == (w["track_window_depth"] == 0)
     assert np.isfinite(rep["recordings"][0]["pipeline"]["ate_rmse"])
     assert "| mov (10 frames) |" in capsys.readouterr().err
 

@@ -116,8 +116,20 @@ def test_run_on_video_writes_all_outputs(tiny_package, video, tmp_path, capsys):
     s4 = json.loads((out4 / "summary.json").read_text())
     assert s4["track_direction"] == "model" and s4["track_direction_from_tracks"] == 0
     assert s4["track_window"] == 0 and s4["track_window_depth"] == 0
+    assert s4["window_scale_s"] == 0 and s4["window_scale_gain"] is None
     assert main([*argv4, "--track-window", "-1"]) == 2  # a clear error, not a traceback
     assert "--track-window -1" in capsys.readouterr().err
+    assert main([*argv4, "--window-scale", "0.5"]) == 0
+    s4 = json.loads((out4 / "summary.json").read_text())
+    assert s4["window_scale_s"] == 0.5 and s4["window_scale_gain"] is None  # 6 frames: no window measured
+    for bad, says in (
+        (["--window-scale", "-1"], "seconds >= 0"),
+        (["--window-scale", "1", "--track-window", "0"], "window_frames > 0"),
+    ):
+        assert main([*argv4, *bad]) == 2
+        assert says in capsys.readouterr().err
+    assert main([*argv4, "--window-scale", "1", "--step-smooth", "0"]) == 2
+    assert "step filter" in capsys.readouterr().err
     assert main([*argv, "--track-refine", "rotation", "--track-scale", "2"]) == 0
     assert json.loads((out3 / "summary.json").read_text())["track_scale"] == 2
     assert main([*argv, "--track-scale", "0"]) == 2  # a clear error, not a traceback
@@ -336,6 +348,11 @@ def test_heldout_cli_takes_sequences_and_a_seed_base(tiny_package, tmp_path, cap
     res = json.loads(out.read_text())
     assert res["track_direction"] == "model" and res["rows"][0]["track_direction_from_tracks"] == 0
     assert res["track_window"] == 2 and 0 <= res["rows"][0]["track_window_depth"] <= 1
+    assert res["window_scale"] == 0
+    assert main([*argv3, "--window-scale", "1", "--step-smooth", "1"]) == 0
+    assert json.loads(out.read_text())["window_scale"] == 1
+    assert main([*argv3, "--window-scale", "1"]) == 2  # the gain lives in the step filter, off here
+    assert "step filter" in capsys.readouterr().err
     assert main([*argv, "--camera", "wide"]) == 2
     assert "WIDTHxHEIGHT@HFOV_DEG" in capsys.readouterr().err
 

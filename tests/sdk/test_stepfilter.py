@@ -52,6 +52,34 @@ def test_filter_bounds_what_one_frame_can_do_and_rejects_bad_settings():
             StepLengthFilter(tau_s=bad)
 
 
+def test_the_gain_from_a_scale_measurement_sets_at_once_then_follows_and_keeps_the_speed():
+    """``rescale``: the first measurement that the lengths were 4x too long
+    puts a quarter on every length at once; the next, of lengths given out at
+    that gain, moves it by 1 - exp(-dt / tau) of the way (in log); a bad
+    ratio is ignored; the filter's speed stays the model's; reset clears."""
+    dt = 1 / 30
+    f = StepLengthFilter(tau_s=1.0)
+    assert f.update(0.02, dt) == pytest.approx(0.02)
+    f.rescale(4.0, dt, 1.0, 0.0)
+    assert f.gain_measured and f.update(0.02, dt) == pytest.approx(0.005, rel=1e-12)
+    f.rescale(2.0, dt, 0.5, math.log(0.25))  # at the gain 1/4 still 2x too long: the target is 1/8
+    g = 1 - math.exp(-dt / 0.5)
+    assert f.log_gain == pytest.approx(math.log(0.25) - g * math.log(2.0), rel=1e-12)
+    before = f.log_gain
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        f.rescale(bad, dt, 1.0, 0.0)
+    assert f.log_gain == before
+    assert math.log(f.update(0.02, dt) / 0.02) == pytest.approx(before, rel=1e-12)
+    assert f.log_speed == pytest.approx(math.log(0.02 / dt), rel=1e-12)
+    f.reset()
+    assert not f.gain_measured and f.update(0.02, dt) == pytest.approx(0.02)
+    # at most clip_log a frame once measured
+    f = StepLengthFilter(tau_s=1.0, clip_log=0.5)
+    f.rescale(1.0, dt, 1.0, 0.0)
+    f.rescale(1e6, 10.0, 1.0, 0.0)
+    assert f.log_gain == pytest.approx(-0.5 * (1 - math.exp(-10.0)), rel=1e-12)
+
+
 def test_reconstructor_filters_the_length_and_keeps_the_direction(tiny_package):
     cam = SimCamera("room", "handheld", n_frames=10, width=224, height=126, seed=23)
     frames = list(cam)

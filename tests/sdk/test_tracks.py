@@ -1,11 +1,13 @@
 """Track refinement: KLT tracks on the model's depth correct its relative pose."""
 
+import math
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
-from abot_edge import StreamingReconstructor
+from abot_edge import InputError, StreamingReconstructor
 from abot_edge.se3 import inv_T, make_T, so3_exp, so3_log
 from abot_edge.tracks import TrackConfig, klt_back, klt_tracks, refine_step, to_gray_u8, window_depth
 from abot_sim import SimCamera
@@ -191,14 +193,21 @@ def test_the_window_depth_is_the_triangulated_shape_in_the_models_units():
     ok = np.ones(n, bool)
     ok[:10] = False
     a_old[10:20] += [0.0, 4.0]
-    z_w, rel, good = window_depth(a, a_old, ok, T_op, K, z_model, TrackConfig())
+    z_w, rel, good, s = window_depth(a, a_old, ok, T_op, K, z_model, TrackConfig())
     assert good.sum() >= 150 and not good[:20].any()
     scale = np.median(z_w[good] / z[good])
     assert scale == pytest.approx(1.7, rel=0.08)
     assert np.median(np.abs(z_w[good] / (scale * z[good]) - 1)) < 0.02
     assert np.median(rel[good]) < 0.1
+    assert s == pytest.approx(1 / 1.7, rel=0.08)  # the true baseline: the model's depth is 1.7x too far
+    # the chain's step between the two frames 2.5x too long: the same shape, the scale says 2.5x
+    long = make_T(T_op[:3, :3], 2.5 * T_op[:3, 3])
+    z_l, _, good_l, s_l = window_depth(a, a_old, ok, long, K, z_model, TrackConfig())
+    assert good_l.sum() >= 150 and s_l / s == pytest.approx(2.5, rel=0.02)
+    np.testing.assert_allclose(z_l[good & good_l], z_w[good & good_l], rtol=0.02)
     short = make_T(T_op[:3, :3], 1e-3 * T_op[:3, 3])
-    assert not window_depth(a, seen_from(short), ok, short, K, z_model, TrackConfig())[2].any()
+    z_s, _, good_s, s_s = window_depth(a, seen_from(short), ok, short, K, z_model, TrackConfig())
+    assert not good_s.any() and math.isnan(s_s)
 
 
 @pytest.mark.parametrize("traj,seed", [("handheld", 11), ("real:fr2_desk", 15)])
@@ -209,7 +218,9 @@ def test_the_window_depth_corrects_a_model_depth_with_the_wrong_shape(traj, seed
     on that depth the tracks turn the direction to 28 deg off (measured),
     lifted on the depth the corners triangulate with frame 0 (the chain's
     pose, here the truth) to 19. The synthetic walker moved within 30 deg
-    of its optical axis: no window depth (measured with it: 33 -> 28)."""
+    of its optical axis: no window depth (measured with it: 33 -> 28) and no
+    scale from it. Where it is used, its scale is the model depth's error
+    (the chain's poses are the truth here: 1 / 1.7 within 10%)."""
     cam = SimCamera("room", traj, n_frames=14, width=224, height=126, seed=seed)
     fo, fp, fc = cam.frame_with_gt(0), cam.frame_with_gt(10), cam.frame_with_gt(11)
     go, gp, gc = (cv2.cvtColor(x["image"], cv2.COLOR_RGB2GRAY) for x in (fo, fp, fc))
@@ -230,9 +241,10 @@ def test_the_window_depth_corrects_a_model_depth_with_the_wrong_shape(traj, seed
     T1, info1 = refine_step(gp, gc, z_bad, cam.K[0, 0], bad, cfg, tracks, window)
     assert info0["window_points"] == 0 and off_deg(bad) > 39
     if traj == "handheld":  # forwards: the corners near the focus of expansion have no parallax to triangulate
-        assert info1["window_points"] == 0 and np.array_equal(T1, T0)
+        assert info1["window_points"] == 0 and np.array_equal(T1, T0) and "window_scale" not in info1
         T1, info1 = refine_step(gp, gc, z_bad, cam.K[0, 0], bad, TrackConfig(window_min_angle_deg=0.0), tracks, window)
     assert info1["window_points"] >= 100 and off_deg(T1) < off_deg(T0) - (2.0 if traj == "handheld" else 5.0)
+    assert info1["window_scale"] == pytest.approx(1 / 1.7, rel=0.1)
     off = TrackConfig(window_min_points=10_000)  # too few triangulated corners: the model's depth, as without
     assert np.array_equal(refine_step(gp, gc, z_bad, cam.K[0, 0], bad, off, tracks, window)[0], T0)
 
@@ -425,7 +437,9 @@ def test_the_window_depth_in_the_stream_is_steps_and_an_early_stop_keeps_its_fra
     among them), so both go on alike. ``window_frames`` 0 uses none."""
     cam = SimCamera("room", "real:fr2_desk", n_frames=13, width=448, height=252, seed=31)
     imgs, ts = [f.image for f in cam], [float(t) for t in cam.times]
-    cfg = TrackConfig(mode="direction", window_frames=3, window_min_points=10, window_min_angle_deg=0.0)
+    cfg = TrackConfig(
+        mode="direction", window_frames=3, window_min_points=10, window_min_angle_deg=0.0, window_scale_tau_s=1.0
+    )
     opts = dict(track_refine=cfg, step_smooth_s=1.0)
     with StreamingReconstructor(DEFAULT, **opts) as a, StreamingReconstructor(DEFAULT, threads=1, **opts) as b:
         want = [a.step(im, timestamp=t) for im, t in zip(imgs[:10], ts[:10], strict=True)]
@@ -435,9 +449,23 @@ def test_the_window_depth_in_the_stream_is_steps_and_an_early_stop_keeps_its_fra
         assert not any(used[:4]) and sum(bool(u) for u in used) >= 3 and a.stats["track_window_depth"] >= 3
         for x, y in zip(want, got, strict=True):
             np.testing.assert_array_equal(x.T_world_cam, y.T_world_cam)
+        # the window's scale put a gain on the lengths from its first measurement on, alike in both
+        first = used.index(next(u for u in used if u))
+        assert a.window_scale_gain() == b.window_scale_gain() != 1.0
+        with StreamingReconstructor(DEFAULT, track_refine=replace(cfg, window_scale_tau_s=0.0), step_smooth_s=1.0) as c:
+            plain = [c.step(im, timestamp=t).T_world_cam for im, t in zip(imgs[: first + 1], ts, strict=False)]
+            assert c.window_scale_gain() is None
+        for x, y in zip(want[:first], plain, strict=False):
+            np.testing.assert_array_equal(x.T_world_cam, y)
+        assert not np.allclose(want[first].T_world_cam, plain[first])
         for x, y in _stop_early_then_step(a, b, imgs, ts, 7, [9, 10, 11, 12]):
             assert x.tracks["window_points"] == y.tracks["window_points"] > 0
             np.testing.assert_array_equal(x.T_world_cam, y.T_world_cam)
     with StreamingReconstructor(DEFAULT, track_refine=TrackConfig(window_frames=0)) as c:
         out = [c.step(im) for im in imgs[:6]]
         assert all(r.tracks["window_points"] == 0 for r in out[1:]) and c.stats["track_window_depth"] == 0
+        assert c.window_scale_gain() is None
+    with pytest.raises(InputError, match="step filter"):
+        StreamingReconstructor(DEFAULT, track_refine=cfg, step_smooth_s=0)
+    with pytest.raises(ValueError, match="window_frames > 0"):
+        TrackConfig(window_frames=0, window_scale_tau_s=1.0)
