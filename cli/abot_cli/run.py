@@ -274,7 +274,7 @@ def run_stream(
         if gt_writer is not None and gt_writer.n >= 3:
             summary["eval"] = _eval_against_gt(out)
         summary["metric_check"] = rec.package.metric_check
-        summary["scale_warning"] = rec.package.scale_warning()
+        summary["scale_warning"] = _with_window_scale(rec.package.scale_warning(), rec)
         if summary["scale_warning"]:
             print(f"abot-edge: warning: {summary['scale_warning']}", file=sys.stderr)
         cf = summary["map_confident_fraction"]
@@ -295,6 +295,28 @@ def run_stream(
         tmp.write_text(json.dumps(summary, indent=2) + "\n")
         tmp.replace(out / "summary.json")
     return summary
+
+
+def _with_window_scale(warning: str | None, rec) -> str | None:
+    """The package's word on its metres, with what ``--window-scale`` did
+    (or could do) about them on this run."""
+    tau = rec.track_cfg.window_scale_tau_s if rec.track_cfg is not None else 0.0
+    if tau > 0:
+        gain = rec.window_scale_gain()
+        if gain is None:
+            return (warning + "; " if warning else "") + (
+                "--window-scale never measured the scale (the camera never moved sideways enough over the window): "
+                "the step lengths are the model's own"
+            )
+        return (
+            f"{warning}; the step lengths took their metres from the model's depth (--window-scale: gain {gain:.3g}), "
+            "as far as that depth is metric"
+            if warning
+            else None
+        )
+    if warning and rec.track_cfg is not None and rec.track_cfg.window_frames > 0 and rec.step_filter is not None:
+        return warning + " (--window-scale 1 takes the step lengths' metres from the model's depth: docs/evaluation.md)"
+    return warning
 
 
 WIDE_BASELINE_SHARE = 0.2  # more of a run's frames than this solved from the tracks' PnP: say so

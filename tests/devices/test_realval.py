@@ -129,4 +129,30 @@ def test_run_summary_carries_the_scale_warning(tiny_package, recordings, tmp_pat
     assert main(["run", f"{recordings[0]}@0:4", "--model", str(pkg), "--out", str(out), "--pose-only"]) == 0
     s = json.loads((out / "summary.json").read_text())
     assert s["metric_check"]["scales"] == {"room": 3.0} and "room 3.00" in s["scale_warning"]
+    assert "--window-scale 1 takes" in s["scale_warning"]  # what to try about it
     assert "warning: the metres" in capsys.readouterr().err
+    # with the window's scale on: whether it measured anything (4 frames: it could not)
+    assert main(["run", f"{recordings[0]}@0:4", "--model", str(pkg), "--out", str(out), "--window-scale", "1"]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert "room 3.00" in s["scale_warning"] and "never measured the scale" in s["scale_warning"]
+    assert s["window_scale_gain"] is None
+
+
+def test_the_scale_warning_says_what_the_window_scale_did():
+    from types import SimpleNamespace
+
+    from abot_cli.run import _with_window_scale
+    from abot_edge.tracks import TrackConfig
+
+    def rec(tau, gain, window=10, smooth=True):
+        cfg = TrackConfig(window_frames=window, window_scale_tau_s=tau)
+        return SimpleNamespace(track_cfg=cfg, window_scale_gain=lambda: gain, step_filter=object() if smooth else None)
+
+    w = "the metres of this model did not hold"
+    assert "gain 0.25" in _with_window_scale(w, rec(1.0, 0.25)) and _with_window_scale(w, rec(1.0, 0.25)).startswith(w)
+    assert _with_window_scale(None, rec(1.0, 0.25)) is None  # measured metres that hold: nothing to say
+    assert "never measured" in _with_window_scale(None, rec(1.0, None))
+    assert "--window-scale 1 takes" in _with_window_scale(w, rec(0.0, None))
+    assert _with_window_scale(w, rec(0.0, None, window=0)) == w  # no window depth: nothing to offer
+    assert _with_window_scale(w, rec(0.0, None, smooth=False)) == w
+    assert _with_window_scale(None, rec(0.0, None)) is None
