@@ -192,7 +192,9 @@ def test_int8_package_is_quantized_and_verifies_within_stated_tolerance(tmp_path
     assert report["max_abs_error"]["pose"] > 1e-5  # quantized: not fp32's result (fp32: ~1e-7)
 
 
-@pytest.mark.parametrize("corr", [0, 2], ids=["coarse", "coarse+corr"])
+@pytest.mark.parametrize(
+    "corr", [pytest.param(0, marks=pytest.mark.slow), 2], ids=["coarse", "coarse+corr"]
+)  # the coarse stem alone: its pool and conv are in coarse+corr too
 def test_coarse_stem_package_verifies(tmp_path, corr):
     """The coarse fused stem (pool + pad + strided conv) and the correlation
     stem (shifted slices, softmax) export and stream like PyTorch."""
