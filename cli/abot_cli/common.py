@@ -126,6 +126,29 @@ def _port_baud(spec: str) -> tuple[str, int]:
     return spec, 115200
 
 
+def focal_setting(value: str, source) -> tuple[float | None, str]:
+    """``--focal`` -> (``StreamingReconstructor``'s ``focal_px``, where it came
+    from: "camera" (the source's intrinsics), "given" or "model")."""
+    if value == "model":
+        return None, "model"
+    if value == "auto":
+        f = getattr(source, "focal_px", None)
+        return (float(f), "camera") if f else (None, "model")
+    try:
+        f = float(value)
+    except ValueError:
+        raise AbotEdgeError(f"--focal {value!r}: auto, model or the camera's focal length in pixels") from None
+    if not (f > 0 and f < 1e6):
+        raise AbotEdgeError(f"--focal {value!r}: a focal length is a positive number of pixels")
+    return f, "given"
+
+
+FOCAL_DEFAULT = "auto"  # run --focal
+FOCAL_HELP = (
+    "the focal length (pixels of the frames) the track solve works at: auto (the source's intrinsics where it has "
+    "them: dataset layouts, the simulator; else the model's), model (the focal the model's point map implies: "
+    "~70 deg whatever the camera), or a number"
+)
 WINDOW_SCALE_HELP = (
     "put metres into the step length from the model's depth: where the window depth holds, the ratio of the depth "
     "the tracked corners triangulate with the trajectory's own poses to the model's depth sets a gain on every "

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from abot_edge.errors import AbotEdgeError, InputError
+from abot_edge.pinhole import FOCAL_MODES
 from abot_edge.tracks import DIRECTIONS, WINDOW_FRAMES
 from abot_edge.tracks import MODES as TRACK_MODES
 
@@ -58,6 +59,7 @@ def cmd_heldout(args) -> int:
         track_direction=args.track_direction,
         track_window=check_track_window(args.track_window),
         window_scale=check_window_scale(args.window_scale, args.track_window),
+        focal=args.focal,
         step_smooth_s=step_smooth(args.step_smooth),
         camera=_camera(args.camera),
         **({"seed_base": args.seed_base} if args.seed_base is not None else {}),
@@ -85,6 +87,7 @@ def cmd_validate(args) -> int:
         kw = {"track_scale": scale, "track_direction": args.track_direction}
         kw["track_window"] = check_track_window(args.track_window)
         kw["window_scale"] = check_window_scale(args.window_scale, kw["track_window"])
+        kw["focal"] = args.focal
         res = validate(args.model, recs, vo=not args.no_vo, progress=progress, **kw)
     except ValueError as e:
         raise AbotEdgeError(f"validate: {e}") from None
@@ -93,6 +96,10 @@ def cmd_validate(args) -> int:
     return _emit(res, args.out)
 
 
+FOCAL_HELP = (
+    "the focal length the track solve works at: the recording's camera's (its intrinsics, as run --focal auto "
+    "takes it) or the one the model's point map implies (run --focal model)"
+)
 TRACK_DIRECTION_HELP = "the direction the track correction holds each step to (run --track-direction; default tracks)"
 TRACK_SCALE_HELP = "the KLT tracks at up to N times the model input's resolution (run --track-scale; default 1)"
 TRACK_WINDOW_HELP = (
@@ -259,6 +266,7 @@ def add_commands(sub) -> None:
     ho.add_argument("--track-direction", default="tracks", choices=DIRECTIONS, help=TRACK_DIRECTION_HELP)
     ho.add_argument("--track-window", type=int, default=WINDOW_FRAMES, metavar="N", help=TRACK_WINDOW_HELP)
     ho.add_argument("--window-scale", type=float, default=0.0, metavar="S", help=WINDOW_SCALE_HELP + " (default off)")
+    ho.add_argument("--focal", default="camera", choices=FOCAL_MODES, help=FOCAL_HELP + " (default camera)")
     ho.add_argument("--step-smooth", type=float, default=None, help=STEP_SMOOTH_HELP + " (default off)")
     ho.add_argument(
         "--sequences",
@@ -358,6 +366,9 @@ def add_commands(sub) -> None:
     )
     va.add_argument(
         "--window-scale", type=float, default=0.0, metavar="S", help="in the pipeline, " + WINDOW_SCALE_HELP
+    )
+    va.add_argument(
+        "--focal", default="camera", choices=FOCAL_MODES, help="in the pipeline, " + FOCAL_HELP + " (default camera)"
     )
     va.add_argument("--out", default=None, help="write the JSON report here too")
     va.set_defaults(fn=cmd_validate)

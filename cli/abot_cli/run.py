@@ -17,6 +17,8 @@ from abot_edge.tracks import DIRECTIONS, WINDOW_FRAMES
 from abot_edge.tracks import MODES as TRACK_MODES
 
 from .common import (
+    FOCAL_DEFAULT,
+    FOCAL_HELP,
     STEP_SMOOTH_HELP,
     WINDOW_SCALE_HELP,
     _need_export,
@@ -24,6 +26,7 @@ from .common import (
     _port_baud,
     _Progress,
     _sigterm_to_interrupt,
+    focal_setting,
     track_mode,
 )
 from .common import step_smooth as step_smooth_setting
@@ -73,6 +76,7 @@ def run_stream(
     track_direction: str = "tracks",
     track_window: int | None = None,
     window_scale: float = 0.0,
+    focal: str = FOCAL_DEFAULT,
     step_smooth: float | None = None,
     max_frames: int | None = None,
     stride: int = 1,
@@ -121,6 +125,7 @@ def run_stream(
     source = open_source(spec, layout=layout, topic=topic)
     ahead = lookahead == "on" or (lookahead == "auto" and not getattr(source, "live", False))
     tracks = track_mode(track_refine, track_scale, track_direction, track_window, window_scale)
+    focal_px, focal_from = focal_setting(focal, source)
     rec = StreamingReconstructor(
         model,
         provider=provider,
@@ -132,6 +137,7 @@ def run_stream(
         descriptors=loop_closure,
         track_refine=tracks,
         step_smooth_s=step_smooth_setting(step_smooth, default="auto"),
+        focal_px=focal_px,
     )
     lc = None
     if loop_closure:
@@ -252,6 +258,8 @@ def run_stream(
             "track_direction_from_tracks": rec.stats["track_direction_from_tracks"],  # the model's direction replaced
             "track_window_depth": rec.stats["track_window_depth"],  # lifted on depth triangulated over the window
             "window_scale_s": rec.track_cfg.window_scale_tau_s if rec.track_cfg is not None else None,
+            "focal_px": rec.focal_px,  # the camera's focal the track solve worked at (None: the model's own)
+            "focal_from": focal_from,
             # the gain the window's depth put on the model's step length (None: never measured or off)
             "window_scale_gain": rec.window_scale_gain(),
             "step_smooth_s": rec.step_filter.tau_s if rec.step_filter is not None else None,
@@ -400,6 +408,7 @@ RUN_OPTIONS = (
     "track_direction",
     "track_window",
     "window_scale",
+    "focal",
     "step_smooth",
     "max_frames",
     "stride",
@@ -573,6 +582,9 @@ def add_commands(sub) -> None:
         help="lift the tracked corners on the depth they triangulate with the frame N before the previous one and "
         f"the trajectory's poses between them, where enough do (default {WINDOW_FRAMES}, the model's KV window; "
         "0: the model's depth only; docs/evaluation.md)",
+    )
+    r.add_argument(
+        "--focal", default=FOCAL_DEFAULT, metavar="auto|model|PX", help=FOCAL_HELP + f" (default {FOCAL_DEFAULT})"
     )
     r.add_argument(
         "--window-scale",

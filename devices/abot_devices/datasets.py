@@ -172,6 +172,12 @@ class PosedLayout(FrameSource):
             d = cv2.remap(d, *self.undistort, cv2.INTER_NEAREST)
         return d
 
+    @property
+    def focal_px(self) -> float | None:
+        """fx of the frames as they come out (after any undistortion)."""
+        f = float(self.K_px[0, 0])
+        return f if f > 1.0 else None
+
     def gt(self, i: int) -> dict | None:
         """Ground truth of frame ``i``: ``T_world_cam``, ``K``, ``t`` (None without a pose)."""
         if self.poses is None or not np.isfinite(self.poses[i]).all():

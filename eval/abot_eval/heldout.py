@@ -12,13 +12,21 @@ import cv2
 import numpy as np
 from abot_edge import StreamingReconstructor
 from abot_edge.package import load_package
+from abot_edge.pinhole import FOCAL_MODES
 from abot_edge.se3 import compose_steps, make_T, relative_steps, so3_log
 from abot_edge.tracks import WINDOW_FRAMES, track_setting
 from abot_eval.metrics import constant_velocity, evaluate
 from abot_sim import SimCamera
 
+
 # the reconstructor's counts of what the track correction did, reported per sequence / recording: the frames
 # it fell back on, was anchored by PnP on, took the tracks' direction on, lifted on the window's depth
+def check_focal_mode(focal: str) -> str:
+    if focal not in FOCAL_MODES:
+        raise ValueError(f"focal={focal!r}: one of {FOCAL_MODES}")
+    return focal
+
+
 TRACK_COUNTS = ("track_fallbacks", "track_anchored", "track_direction_from_tracks", "track_window_depth")
 
 HELDOUT_SEED_BASE = 1_000_000
@@ -210,6 +218,7 @@ def evaluate_sequence(
     track_direction: str = "tracks",
     track_window: int = WINDOW_FRAMES,
     window_scale: float = 0.0,
+    focal: str = "camera",
 ) -> dict:
     """One held-out sequence (``fps``: the camera's rate; the published
     table is at 15; ``width``, ``height``, ``fov_deg``: the simulated camera,
@@ -220,11 +229,13 @@ def evaluate_sequence(
     ``track_scale`` (``TrackConfig.max_scale``), ``track_direction``,
     ``track_window`` and ``window_scale`` (``TrackConfig.direction``,
     ``window_frames``, ``window_scale_tau_s``); ``step_smooth_s``: the SDK's
-    step-length filter (None: off)."""
+    step-length filter (None: off); ``focal``: ``FOCAL_MODES`` ("camera":
+    the simulated camera's focal for the SDK, ``focal_px``)."""
     if recon_every:
         pkg = load_package(model_dir)
         width, height = pkg.width, pkg.height
     cam = SimCamera(scene, traj, n_frames=n_frames, width=width, height=height, seed=seed, fps=fps, fov_deg=fov_deg)
+    check_focal_mode(focal)
     images = [f.image for f in cam]
     T_gt = cam.poses
     t = cam.times
@@ -236,6 +247,7 @@ def evaluate_sequence(
         refiner=refiner,
         track_refine=track_setting(track_refine, track_scale, track_direction, track_window, window_scale),
         step_smooth_s=step_smooth_s,
+        focal_px=float(cam.K[0, 0]) if focal == "camera" else None,
     ) as rec:
         T_est = []
         for i, (img, ti) in enumerate(zip(images, t, strict=True)):
@@ -310,6 +322,7 @@ def heldout_table(
     track_direction: str = "tracks",
     track_window: int = WINDOW_FRAMES,
     window_scale: float = 0.0,
+    focal: str = "camera",
 ) -> dict:
     """Sequence ``k``'s seed ``s`` is ``seed_base + 100 k + s``; the published
     table is the default ``sequences`` from ``HELDOUT_SEED_BASE``. ``camera``:
@@ -338,6 +351,7 @@ def heldout_table(
                     track_direction=track_direction,
                     track_window=track_window,
                     window_scale=window_scale,
+                    focal=focal,
                     **({"width": camera[0], "height": camera[1], "fov_deg": camera[2]} if camera else {}),
                 )
             )
@@ -372,6 +386,7 @@ def heldout_table(
         "track_direction": track_direction if track_refine else None,
         "track_window": track_window if track_refine else None,
         "window_scale": window_scale if track_refine else None,
+        "focal": focal,
         "step_smooth_s": step_smooth_s,
         "seed_base": seed_base,
         "camera": list(camera) if camera else None,

@@ -19,7 +19,7 @@ from abot_edge import StreamingReconstructor
 from abot_edge.tracks import WINDOW_FRAMES, track_setting
 from abot_eval.metrics import constant_velocity, evaluate
 
-from .heldout import TRACK_COUNTS, classical_vo, pose_response
+from .heldout import TRACK_COUNTS, check_focal_mode, classical_vo, pose_response
 
 log = logging.getLogger(__name__)
 STILL_SPREAD_M = 0.02  # a true path that stays within this of its start is a still camera
@@ -36,6 +36,7 @@ def _stream(
     track_direction: str = "tracks",
     track_window: int = WINDOW_FRAMES,
     window_scale: float = 0.0,
+    focal_px: float | None = None,
 ) -> tuple[np.ndarray, dict]:
     """The poses ``[N, 4, 4]`` of the model alone or of ``run``'s pipeline,
     and the pipeline's ``TRACK_COUNTS`` (frames the tracks fell back on, were
@@ -44,7 +45,7 @@ def _stream(
     empty for the model alone."""
     if pipeline:
         tracks = track_setting("direction", track_scale, track_direction, track_window, window_scale)
-        kw = {"track_refine": tracks, "step_smooth_s": "auto"}
+        kw = {"track_refine": tracks, "step_smooth_s": "auto", "focal_px": focal_px}
     else:
         kw = {"track_refine": None}
     with StreamingReconstructor(model_dir, pose_only=not pipeline, **kw) as rec:
@@ -73,6 +74,7 @@ def validate_recording(
     track_direction: str = "tracks",
     track_window: int = WINDOW_FRAMES,
     window_scale: float = 0.0,
+    focal: str = "camera",
 ) -> dict:
     """One recording ``DIR[@A:B]``: every method's Sim(3) ATE / RPE_t / RPE_r
     (gap 1) and scale, or for a still camera how far each wanders."""
@@ -94,6 +96,7 @@ def validate_recording(
     T_gt = seq.poses[idx]
     est = {"model": _stream(model_dir, imgs, t, False)[0]}
     kw = {"track_window": track_window, "window_scale": window_scale}
+    kw["focal_px"] = float(seq.K_px[0, 0]) if check_focal_mode(focal) == "camera" else None
     est["pipeline"], counts = _stream(model_dir, imgs, t, True, track_scale, track_direction, **kw)
     est["constant_velocity"] = constant_velocity(T_gt)
     if vo:
@@ -134,6 +137,7 @@ def validate(
     track_direction: str = "tracks",
     track_window: int = WINDOW_FRAMES,
     window_scale: float = 0.0,
+    focal: str = "camera",
 ) -> dict:
     """Every ``(name, spec)`` recording; ``targets`` says which of the
     project's bars each moving recording meets. ``track_scale``,
@@ -141,7 +145,7 @@ def validate(
     ``TrackConfig.max_scale``, ``direction``, ``window_frames`` and
     ``window_scale_tau_s``."""
     rows = []
-    kw = {"track_window": track_window, "window_scale": window_scale}
+    kw = {"track_window": track_window, "window_scale": window_scale, "focal": check_focal_mode(focal)}
     for name, spec in recordings:
         rows.append(validate_recording(model_dir, spec, name, vo, track_scale, track_direction, **kw))
         if progress is not None:
@@ -152,6 +156,7 @@ def validate(
         "track_direction": track_direction,
         "track_window": track_window,
         "window_scale": window_scale,
+        "focal": focal,
         "recordings": rows,
         "targets": targets(rows),
     }

@@ -11,6 +11,11 @@ def _centred_pixels(H: int, W: int) -> tuple[np.ndarray, np.ndarray]:
     return np.meshgrid(np.arange(W) + 0.5 - W / 2, np.arange(H) + 0.5 - H / 2)
 
 
+# where the track solve's focal comes from (``StreamingReconstructor(focal_px=)``):
+# the model's own point map, or the camera's intrinsics where a recording has them
+FOCAL_MODES = ("model", "camera")
+
+
 def focal_from_points(points: np.ndarray, mask: np.ndarray) -> float:
     """Least-squares focal length (pixels) of a camera-frame point map with
     the principal point at the image centre."""

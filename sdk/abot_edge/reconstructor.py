@@ -20,7 +20,7 @@ import numpy as np
 from .errors import InputError
 from .package import ModelPackage, load_package
 from .pinhole import focal_from_points
-from .preprocess import fit_to, to_rgb_float
+from .preprocess import fit_geometry, fit_to, to_rgb_float
 from .runtime import RuntimeConfig, make_session
 from .se3 import PoseChain, inv_T, make_T, so3_exp, svd_orthogonalize, transform_points
 from .source import Frame
@@ -193,8 +193,13 @@ class StreamingReconstructor:
     ``step_smooth_s``: the step-length filter's time constant in seconds
     (``abot_edge.stepfilter``; None or 0: each step keeps the length it came
     with; "auto": the package's own ``step_smooth_s``, else
-    ``stepfilter.DEFAULT_TAU_S``, as ``run`` does). Memory is fixed at
-    construction: nothing grows with the length of the stream.
+    ``stepfilter.DEFAULT_TAU_S``, as ``run`` does). ``focal_px``: the
+    camera's focal length in the pixels of the frames fed (fx of a pinhole,
+    after any undistortion); the track solve then works at that focal fitted
+    to the input, else at the focal the model's point map implies, which is
+    ~155 px of the 224x126 input (a ~70-deg camera) whatever the camera
+    (docs/evaluation.md). Memory is fixed at construction: nothing grows
+    with the length of the stream.
     """
 
     def __init__(
@@ -213,6 +218,7 @@ class StreamingReconstructor:
         refiner: bool = True,
         track_refine: str | TrackConfig | None = None,
         step_smooth_s: float | str | None = None,
+        focal_px: float | None = None,
     ):
         if dense_every < 1:
             raise ValueError(f"{dense_every=} must be >= 1")
@@ -224,6 +230,10 @@ class StreamingReconstructor:
             own = self.package.step_smooth_s
             step_smooth_s = DEFAULT_TAU_S if own is None else own
         self.step_filter = StepLengthFilter(step_smooth_s) if step_smooth_s else None
+        if focal_px is not None and not (np.isfinite(focal_px) and focal_px > 0):
+            raise InputError(f"{focal_px=} must be a positive number of pixels (None: the model's own)")
+        self.focal_px = None if focal_px is None else float(focal_px)
+        self._focal_in: float | None = None  # focal_px fitted to the input, for the last admitted frame's size
         if track_refine is not None and track_refine.window_scale_tau_s > 0 and self.step_filter is None:
             raise InputError("the window's scale (window_scale_tau_s) is a gain in the step filter: set step_smooth_s")
         self.rc = RuntimeConfig(provider=provider, threads=threads, fallback_to_cpu=fallback_to_cpu)
@@ -545,6 +555,9 @@ class StreamingReconstructor:
         size = np.shape(image)[:2]
         if self._last_size is not None and size != self._last_size:
             self.stats["size_changes"] += 1
+        if self.focal_px is not None and size != self._last_size:
+            _, _, new_w, _, _ = fit_geometry(size[0], size[1], self.H, self.W, self.package.input_fit)
+            self._focal_in = self.focal_px * new_w / size[1]
         self._last_size = size
         self._admit_ts = timestamp if timestamp is not None else self._admit_ts
         return frame, gray
@@ -665,6 +678,8 @@ class StreamingReconstructor:
         if self.track_cfg is not None:
             # the model's own focal, fitted to its points (the confident ones)
             focal = focal_from_points(self._points[0], conf >= 0.25 * np.median(conf))
+            if self._focal_in is not None:  # the camera's own (a frame of another size mid-stream: from its admission)
+                focal = self._focal_in
             self._track_prev = (gray, self._points[0][..., 2].copy(), focal)
         if want:
             res.points_cam = self._points[0].copy()

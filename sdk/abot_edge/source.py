@@ -15,9 +15,12 @@ class Frame:
 
 
 class FrameSource:
-    """Base class: ``with source: for frame in source: ...``."""
+    """Base class: ``with source: for frame in source: ...``. ``focal_px``:
+    the frames' focal length in pixels where the source knows its camera
+    (a dataset's intrinsics, the simulator's camera), else None."""
 
     stats: dict
+    focal_px: float | None = None
 
     def open(self) -> FrameSource:
         return self

@@ -650,6 +650,11 @@ class SimCamera(FrameSource):
     def gt(self, i: int) -> dict:
         return {"T_world_cam": self.poses[i].copy(), "K": self.K.copy(), "t": float(self.times[i])}
 
+    @property
+    def focal_px(self) -> float:
+        """The simulated camera's focal length (pixels at ``width x height``)."""
+        return float(self.K[0, 0])
+
     def frame_with_gt(self, i: int) -> dict:
         img, depth = self.render(self.poses[i])
         return {"image": img, "depth": depth, **self.gt(i)}

@@ -268,3 +268,9 @@ def test_run_on_a_dataset_writes_ground_truth_and_eval(tiny_package, tmp_path, c
     gt_rows = [ln for ln in (out / "groundtruth_tum.txt").read_text().splitlines() if not ln.startswith("#")]
     assert len(gt_rows) == N - 1  # the frame whose pose is lost is left out of the ground truth
     assert s["eval"]["model"]["n_poses"] == N - 1
+    # the layout's intrinsics are the track solve's focal (run --focal auto), --focal model the model's own
+    assert s["focal_from"] == "camera" and s["focal_px"] == pytest.approx(open_source(str(root)).K_px[0, 0])
+    argv = ["run", f"{root}@0:3", "--model", str(tiny_package), "--out", str(out), "--pose-only"]
+    assert main([*argv, "--focal", "model"]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["focal_from"] == "model" and s["focal_px"] is None

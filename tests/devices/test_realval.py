@@ -41,6 +41,7 @@ def test_validate_scores_moving_and_still_recordings(tiny_package, recordings, t
     assert set(rep["targets"]["mov"]) >= {"model_beats_cv_rpe_t", "pipeline_beats_vo_ate", "scale_within_0.67_1.5"}
     assert rep["targets"]["still"]["pipeline_still_under_2cm"] == (st["pipeline"]["moved"]["max_m"] < 0.02)
     assert rep["track_direction"] == "tracks" and rep["track_window"] == 10 and rep["window_scale"] == 0
+    assert rep["focal"] == "camera"
     assert mov["window_scale_gain"] is None
     # the model's own direction for the pipeline, on every 2nd frame of the recording
     assert (

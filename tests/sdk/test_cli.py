@@ -117,6 +117,13 @@ def test_run_on_video_writes_all_outputs(tiny_package, video, tmp_path, capsys):
     assert s4["track_direction"] == "model" and s4["track_direction_from_tracks"] == 0
     assert s4["track_window"] == 0 and s4["track_window_depth"] == 0
     assert s4["window_scale_s"] == 0 and s4["window_scale_gain"] is None
+    assert s4["focal_from"] == "model" and s4["focal_px"] is None  # a video: no intrinsics
+    assert main([*argv4, "--focal", "180"]) == 0
+    s4 = json.loads((out4 / "summary.json").read_text())
+    assert s4["focal_from"] == "given" and s4["focal_px"] == 180.0
+    for bad in ("wide", "-3"):
+        assert main([*argv4, "--focal", bad]) == 2
+        assert "--focal" in capsys.readouterr().err
     assert main([*argv4, "--track-window", "-1"]) == 2  # a clear error, not a traceback
     assert "--track-window -1" in capsys.readouterr().err
     assert main([*argv4, "--window-scale", "0.5"]) == 0
@@ -348,7 +355,8 @@ def test_heldout_cli_takes_sequences_and_a_seed_base(tiny_package, tmp_path, cap
     res = json.loads(out.read_text())
     assert res["track_direction"] == "model" and res["rows"][0]["track_direction_from_tracks"] == 0
     assert res["track_window"] == 2 and 0 <= res["rows"][0]["track_window_depth"] <= 1
-    assert res["window_scale"] == 0
+    assert res["window_scale"] == 0 and res["focal"] == "camera"
+    assert main([*argv3, "--focal", "model"]) == 0 and json.loads(out.read_text())["focal"] == "model"
     assert main([*argv3, "--window-scale", "1", "--step-smooth", "1"]) == 0
     assert json.loads(out.read_text())["window_scale"] == 1
     assert main([*argv3, "--window-scale", "1"]) == 2  # the gain lives in the step filter, off here

@@ -469,3 +469,34 @@ def test_the_window_depth_in_the_stream_is_steps_and_an_early_stop_keeps_its_fra
         StreamingReconstructor(DEFAULT, track_refine=cfg, step_smooth_s=0)
     with pytest.raises(ValueError, match="window_frames > 0"):
         TrackConfig(window_frames=0, window_scale_tau_s=1.0)
+
+
+def test_the_cameras_focal_fitted_to_the_input_is_what_the_track_solve_works_at(tiny_package):
+    """``focal_px``: the camera's focal in the frames' pixels, fitted to the
+    input with the frame (``fit_geometry``: a 448x252 camera and a 4:3 one
+    at their own scales), in place of the focal the model's points imply;
+    the model's own steps as without it; a bad focal is a clear error."""
+    from abot_edge.preprocess import fit_geometry
+
+    cam = SimCamera("room", "handheld", n_frames=5, width=448, height=252, seed=21)
+    imgs = [f.image for f in cam]
+    with StreamingReconstructor(tiny_package, pose_only=True, track_refine="direction") as own:
+        mine = [own.step(im) for im in imgs]
+    f = cam.focal_px
+    with StreamingReconstructor(tiny_package, pose_only=True, track_refine="direction", focal_px=f) as rec:
+        H, W, fit = rec.H, rec.W, rec.package.input_fit
+
+        def fitted(h, w):
+            return f * fit_geometry(h, w, H, W, fit)[2] / w
+
+        out = [rec.step(im) for im in imgs]
+        assert all(r.tracks["focal_px"] == pytest.approx(fitted(252, 448), rel=1e-12) for r in out[1:])
+        assert all(r.tracks["focal_px"] != pytest.approx(fitted(252, 448), rel=1e-3) for r in mine[1:])
+        for a, b in zip(mine[1:], out[1:], strict=True):
+            np.testing.assert_array_equal(a.tracks["T_model"], b.tracks["T_model"])
+        rec.reset()
+        out = [rec.step(cv2.resize(im, (320, 240))) for im in imgs[:3]]
+        assert out[1].tracks["focal_px"] == pytest.approx(fitted(240, 320), rel=1e-12) != fitted(252, 448)
+    for bad in (0.0, -5.0, float("nan")):
+        with pytest.raises(InputError, match="focal_px"):
+            StreamingReconstructor(tiny_package, focal_px=bad)
