@@ -676,10 +676,11 @@ class StreamingReconstructor:
         res.latency_ms["dense_head"] = self._dense.run()
         conf = 1.0 / (1.0 + np.exp(-self._conf[0]))
         if self.track_cfg is not None:
-            # the model's own focal, fitted to its points (the confident ones)
-            focal = focal_from_points(self._points[0], conf >= 0.25 * np.median(conf))
-            if self._focal_in is not None:  # the camera's own (a frame of another size mid-stream: from its admission)
-                focal = self._focal_in
+            # the camera's own focal (a frame of another size mid-stream: from its admission), else the model's,
+            # fitted to its points (the confident ones)
+            focal = self._focal_in
+            if focal is None:
+                focal = focal_from_points(self._points[0], conf >= 0.25 * np.median(conf))
             self._track_prev = (gray, self._points[0][..., 2].copy(), focal)
         if want:
             res.points_cam = self._points[0].copy()
