@@ -96,7 +96,7 @@ def cmd_validate(args) -> int:
     return _emit(res, args.out)
 
 
-FOCAL_HELP = (
+FOCAL_MODE_HELP = (
     "the focal length the track solve works at: the recording's camera's (its intrinsics, as run --focal auto "
     "takes it) or the one the model's point map implies (run --focal model)"
 )
@@ -266,7 +266,7 @@ def add_commands(sub) -> None:
     ho.add_argument("--track-direction", default="tracks", choices=DIRECTIONS, help=TRACK_DIRECTION_HELP)
     ho.add_argument("--track-window", type=int, default=WINDOW_FRAMES, metavar="N", help=TRACK_WINDOW_HELP)
     ho.add_argument("--window-scale", type=float, default=0.0, metavar="S", help=WINDOW_SCALE_HELP + " (default off)")
-    ho.add_argument("--focal", default="camera", choices=FOCAL_MODES, help=FOCAL_HELP + " (default camera)")
+    ho.add_argument("--focal", default="camera", choices=FOCAL_MODES, help=FOCAL_MODE_HELP + " (default camera)")
     ho.add_argument("--step-smooth", type=float, default=None, help=STEP_SMOOTH_HELP + " (default off)")
     ho.add_argument(
         "--sequences",
@@ -368,7 +368,10 @@ def add_commands(sub) -> None:
         "--window-scale", type=float, default=0.0, metavar="S", help="in the pipeline, " + WINDOW_SCALE_HELP
     )
     va.add_argument(
-        "--focal", default="camera", choices=FOCAL_MODES, help="in the pipeline, " + FOCAL_HELP + " (default camera)"
+        "--focal",
+        default="camera",
+        choices=FOCAL_MODES,
+        help="in the pipeline, " + FOCAL_MODE_HELP + " (default camera)",
     )
     va.add_argument("--out", default=None, help="write the JSON report here too")
     va.set_defaults(fn=cmd_validate)

@@ -19,14 +19,15 @@ from abot_eval.metrics import constant_velocity, evaluate
 from abot_sim import SimCamera
 
 
-# the reconstructor's counts of what the track correction did, reported per sequence / recording: the frames
-# it fell back on, was anchored by PnP on, took the tracks' direction on, lifted on the window's depth
 def check_focal_mode(focal: str) -> str:
+    """``focal`` as told if it is one of ``FOCAL_MODES``, else a clear error."""
     if focal not in FOCAL_MODES:
         raise ValueError(f"focal={focal!r}: one of {FOCAL_MODES}")
     return focal
 
 
+# the reconstructor's counts of what the track correction did, reported per sequence / recording: the frames
+# it fell back on, was anchored by PnP on, took the tracks' direction on, lifted on the window's depth
 TRACK_COUNTS = ("track_fallbacks", "track_anchored", "track_direction_from_tracks", "track_window_depth")
 
 HELDOUT_SEED_BASE = 1_000_000
@@ -234,8 +235,8 @@ def evaluate_sequence(
     if recon_every:
         pkg = load_package(model_dir)
         width, height = pkg.width, pkg.height
-    cam = SimCamera(scene, traj, n_frames=n_frames, width=width, height=height, seed=seed, fps=fps, fov_deg=fov_deg)
     check_focal_mode(focal)
+    cam = SimCamera(scene, traj, n_frames=n_frames, width=width, height=height, seed=seed, fps=fps, fov_deg=fov_deg)
     images = [f.image for f in cam]
     T_gt = cam.poses
     t = cam.times
@@ -247,7 +248,7 @@ def evaluate_sequence(
         refiner=refiner,
         track_refine=track_setting(track_refine, track_scale, track_direction, track_window, window_scale),
         step_smooth_s=step_smooth_s,
-        focal_px=float(cam.K[0, 0]) if focal == "camera" else None,
+        focal_px=cam.focal_px if focal == "camera" else None,
     ) as rec:
         T_est = []
         for i, (img, ti) in enumerate(zip(images, t, strict=True)):

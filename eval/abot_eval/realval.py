@@ -96,7 +96,7 @@ def validate_recording(
     T_gt = seq.poses[idx]
     est = {"model": _stream(model_dir, imgs, t, False)[0]}
     kw = {"track_window": track_window, "window_scale": window_scale}
-    kw["focal_px"] = float(seq.K_px[0, 0]) if check_focal_mode(focal) == "camera" else None
+    kw["focal_px"] = seq.focal_px if check_focal_mode(focal) == "camera" else None
     est["pipeline"], counts = _stream(model_dir, imgs, t, True, track_scale, track_direction, **kw)
     est["constant_velocity"] = constant_velocity(T_gt)
     if vo:

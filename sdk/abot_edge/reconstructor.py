@@ -316,7 +316,9 @@ class StreamingReconstructor:
         k = self.track_cfg.window_frames if self.track_cfg is not None else 0
         self._gray_back: deque = deque(maxlen=k + 2 if k else 0)
         self._pose_back: deque = deque(maxlen=k + 1 if k else 0)
-        self._gain_back: deque = deque(maxlen=k if k else 1)  # the step filter's log gain on the window's steps
+        # the step filter's log gain on the window's last k steps (TrackConfig.window_scale_tau_s; none when off)
+        scaled = self.track_cfg is not None and self.track_cfg.window_scale_tau_s > 0
+        self._gain_back: deque = deque(maxlen=k if scaled else 0)
         # KLT of frame n-1 -> n runs on this thread while the graphs run (OpenCV
         # and onnxruntime release the GIL). On 2 cores the sessions keep both
         # threads: 36.9 fps for the whole pipeline against 34.1 with one
@@ -753,7 +755,8 @@ class StreamingReconstructor:
         if tau > 0 and "window_scale" in info and self._gain_back:
             self.step_filter.rescale(info["window_scale"], dt, tau, float(np.mean(self._gain_back)))
         smooth = self.step_filter.update(before, dt)
-        self._gain_back.append(self.step_filter.log_gain)
+        if self._gain_back.maxlen:
+            self._gain_back.append(self.step_filter.log_gain)
         if length > 0:
             T = T.copy()
             T[:3, 3] *= smooth * shrink / length

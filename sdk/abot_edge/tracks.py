@@ -150,8 +150,9 @@ class TrackConfig:
     step filter (``stepfilter.StepLengthFilter.rescale``) puts the inverse
     on every step length from then on, set by the first measurement and
     followed with this time constant. The metres are then the model depth's
-    (docs/evaluation.md: 7-Scenes' steps 4x too long -> within 0.8-1.9x;
-    in a simulated room, where the model's depth is 1.65x too near, 0.6x)."""
+    (docs/evaluation.md: 7-Scenes' steps 2.9-7.5x too long over 40-frame
+    stretches -> 0.67-1.85x; in a simulated room, where the model's depth is
+    1.65x too near, 0.54-0.65x)."""
 
     mode: str = "direction"
     max_corners: int = 400
@@ -242,14 +243,20 @@ def to_gray_u8(frame: np.ndarray) -> np.ndarray:
 def _lk_both_ways(g0: np.ndarray, g1: np.ndarray, p0: np.ndarray, cfg: TrackConfig, scale: int):
     """Pyramidal LK of the points ``p0`` ``[N, 1, 2]`` float32 from ``g0`` into
     ``g1`` and back: where they went and which came back to within ``fb_px``."""
+    p1, ok = _lk(g0, g1, p0, cfg, scale)
+    pb, ok2 = _lk(g1, g0, p1.astype(np.float32).reshape(-1, 1, 2), cfg, scale)
+    back = np.linalg.norm(pb - p0.reshape(-1, 2), axis=1)
+    return p1, ok & ok2 & (back < cfg.fb_px * scale)
+
+
+def _lk(g0: np.ndarray, g1: np.ndarray, p0: np.ndarray, cfg: TrackConfig, scale: int):
+    """One pyramidal LK pass of ``p0`` ``[N, 1, 2]`` float32 from ``g0`` into
+    ``g1`` at the config's window and levels: ``([N, 2], found [N])``."""
     import cv2
 
     win = cfg.window_px * scale
-    lk = {"winSize": (win, win), "maxLevel": cfg.levels}
-    p1, st, _ = cv2.calcOpticalFlowPyrLK(g0, g1, p0, None, **lk)
-    pb, st2, _ = cv2.calcOpticalFlowPyrLK(g1, g0, p1, None, **lk)
-    back = np.linalg.norm((pb - p0).reshape(-1, 2), axis=1)
-    return p1.reshape(-1, 2), (st.ravel() == 1) & (st2.ravel() == 1) & (back < cfg.fb_px * scale)
+    p1, st, _ = cv2.calcOpticalFlowPyrLK(g0, g1, p0, None, winSize=(win, win), maxLevel=cfg.levels)
+    return p1.reshape(-1, 2), st.ravel() == 1
 
 
 def _to_input(p: np.ndarray, scale: int) -> np.ndarray:
@@ -291,14 +298,11 @@ def klt_back(
     (``window_depth``: its residual, the ratio to the model's depth), and the
     way back would double the cost (5 ms for 350 corners at 224x126) for no
     gain (7-Scenes 800-999: 0.049 / 0.0083 with it, 0.045 / 0.0082 without)."""
-    import cv2
-
     if gray_old.shape != gray_prev.shape or not len(a):
         return np.zeros((len(a), 2)), np.zeros(len(a), bool)
     p0 = (a * scale + 0.5 * (scale - 1)).astype(np.float32).reshape(-1, 1, 2)
-    win = cfg.window_px * scale
-    p1, st, _ = cv2.calcOpticalFlowPyrLK(gray_prev, gray_old, p0, None, winSize=(win, win), maxLevel=cfg.levels)
-    return _to_input(p1.reshape(-1, 2), scale), st.ravel() == 1
+    p1, ok = _lk(gray_prev, gray_old, p0, cfg, scale)
+    return _to_input(p1, scale), ok
 
 
 def off_axis_deg(t: np.ndarray) -> float:
