@@ -146,8 +146,8 @@ def focal_setting(value: str, source) -> tuple[float | None, str]:
 FOCAL_DEFAULT = "auto"  # run --focal
 FOCAL_HELP = (
     "the focal length (pixels of the frames) the track solve works at: auto (the source's intrinsics where it has "
-    "them: dataset layouts, the simulator; else the model's), model (the focal the model's point map implies: "
-    "~70 deg whatever the camera), or a number"
+    "them: dataset layouts, the simulator, a bag's CameraInfo, an OAK's calibration, --calib; else the model's), "
+    "model (the focal the model's point map implies: ~70 deg whatever the camera), or a number"
 )
 WINDOW_SCALE_HELP = (
     "put metres into the step length from the model's depth: where the window depth holds, the ratio of the depth "

@@ -77,6 +77,7 @@ def run_stream(
     track_window: int | None = None,
     window_scale: float = 0.0,
     focal: str = FOCAL_DEFAULT,
+    calib: str | None = None,
     step_smooth: float | None = None,
     max_frames: int | None = None,
     stride: int = 1,
@@ -122,7 +123,7 @@ def run_stream(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     load_package(model, verify_checksums=False)  # a bad package is the first error, before the source's
-    source = open_source(spec, layout=layout, topic=topic)
+    source = open_source(spec, layout=layout, topic=topic, calibration=calib)
     ahead = lookahead == "on" or (lookahead == "auto" and not getattr(source, "live", False))
     tracks = track_mode(track_refine, track_scale, track_direction, track_window, window_scale)
     focal_px, focal_from = focal_setting(focal, source)
@@ -187,6 +188,9 @@ def run_stream(
     _sigterm_to_interrupt()
     try:
         with source:
+            if focal == "auto" and focal_from == "model" and getattr(source, "focal_px", None):
+                focal_px, focal_from = focal_setting(focal, source)  # a camera's calibration, read as it opened
+                rec.set_focal(focal_px)
             for index, res in _results(rec, source, stride, ahead, max_frames):
                 gt = source.gt(index) if gt_writer is not None else None  # None: no pose for this frame
                 with _whole_frame():
@@ -409,6 +413,7 @@ RUN_OPTIONS = (
     "track_window",
     "window_scale",
     "focal",
+    "calib",
     "step_smooth",
     "max_frames",
     "stride",
@@ -585,6 +590,14 @@ def add_commands(sub) -> None:
     )
     r.add_argument(
         "--focal", default=FOCAL_DEFAULT, metavar="auto|model|PX", help=FOCAL_HELP + f" (default {FOCAL_DEFAULT})"
+    )
+    r.add_argument(
+        "--calib",
+        default=None,
+        metavar="FILE[#camN]",
+        help="the camera's calibration for a video, image folder, webcam, stream, bag (in place of its CameraInfo) "
+        "or OAK (in place of its factory one): a ROS camera_info YAML, OpenCV calibration YAML / XML / JSON or "
+        "Kalibr camchain (#camN picks a camera); the frames are undistorted and --focal auto takes its focal",
     )
     r.add_argument(
         "--window-scale",

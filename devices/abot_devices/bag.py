@@ -5,9 +5,11 @@
 ``sensor_msgs/Image`` (rgb8, bgr8, rgba8, bgra8, mono8, mono16, 8UC1/3,
 16UC1, bayer_*8) and ``sensor_msgs/CompressedImage`` (JPEG, PNG) are read;
 header stamps are the timestamps (the bag's receive time where a header is
-zero). A ``sensor_msgs/CameraInfo`` beside the image topic gives the
-intrinsics (in ``stats["camera_info"]``) and, where it has distortion, the
-frames are undistorted to a pinhole with square pixels. A message that does
+zero). A ``sensor_msgs/CameraInfo`` beside the image topic (or a
+calibration file, which takes its place) gives the intrinsics (in
+``stats["camera_info"]``) and ``focal_px``; where it has distortion, the
+frames are undistorted to a pinhole with square pixels
+(``calibration.Undistorter``) at the CameraInfo's resolution. A message that does
 not decode is a counted skip; a bag that dies mid-way is a ``SourceError``
 after every frame before it.
 """
@@ -21,6 +23,8 @@ import cv2
 import numpy as np
 from abot_edge.errors import SourceError
 from abot_edge.source import Frame, FrameSource
+
+from .calibration import Calibration, Undistorter
 
 log = logging.getLogger(__name__)
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
@@ -117,9 +121,12 @@ def _stamp_ns(msg, fallback: int) -> int:
 
 
 class BagSource(FrameSource):
-    """Frames of one image topic of a bag; ``topic=None`` takes the only one."""
+    """Frames of one image topic of a bag; ``topic=None`` takes the only one.
+    ``calibration``: the camera's, in place of the bag's CameraInfo;
+    ``undistort=False`` streams the frames as recorded (``focal_px`` is then
+    the raw camera's)."""
 
-    def __init__(self, path, topic: str | None = None, undistort: bool = True):
+    def __init__(self, path, topic: str | None = None, undistort: bool = True, calibration: Calibration | None = None):
         self.path = Path(path)
         if not self.path.exists():
             raise SourceError(f"bag {str(self.path)!r} does not exist")
@@ -147,6 +154,10 @@ class BagSource(FrameSource):
         self.n_messages = chosen[0]["messages"]
         self.undistort = undistort
         self.camera_info = self._camera_info(topics)
+        self.calibration = calibration or self._calibration(self.camera_info)
+        self._undistorter = None
+        if self.calibration is not None and self.undistort:
+            self._undistorter = Undistorter(self.calibration, self.calibration.size or self._first_size())
         self.stats = {
             "frames": 0,
             "bad_messages": 0,
@@ -154,7 +165,57 @@ class BagSource(FrameSource):
             "msgtype": self.msgtype,
             "camera_info": self.camera_info,
         }
-        self._maps = None
+        if calibration is not None:
+            self.stats["calibration"] = calibration.to_dict()
+        if self._undistorter is not None and self.calibration.distorted:
+            self.stats["undistorted_K"] = self._undistorter.K.tolist()
+
+    @property
+    def focal_px(self) -> float | None:
+        """fx of the frames as they come out (None: no CameraInfo, no calibration)."""
+        if self._undistorter is not None:
+            return self._undistorter.focal_px
+        if self.calibration is None:
+            return None
+        w, h = self._first_size()
+        return float(self.calibration.at(w, h)[0, 0])
+
+    def _calibration(self, ci: dict | None) -> Calibration | None:
+        if ci is None:
+            return None
+        size = (ci["width"], ci["height"]) if ci["width"] > 1 and ci["height"] > 1 else None
+        try:
+            fisheye = ci["distortion_model"] in ("equidistant", "fisheye")
+            return Calibration(ci["K"], ci["D"], size, fisheye, f"CameraInfo {ci['topic']}")
+        except SourceError as e:  # a CameraInfo left unfilled (K all zero): the frames are still good
+            log.warning("%s: %s; ignored", self.path, e)
+            return None
+
+    def _first_size(self) -> tuple[int, int]:
+        """(w, h) of the topic's first frame that decodes."""
+        for img, _, _ in self._images():
+            return img.shape[1], img.shape[0]
+        raise SourceError(f"{str(self.path)!r}: no frame of {self.topic} decodes")
+
+    def _images(self, stats: dict | None = None):
+        """(RGB frame, t_ns, message index) of the topic's messages; one that
+        does not decode is counted in ``stats`` and skipped."""
+        reader = _reader(self.path)
+        index = 0
+        with reader:
+            conns = [c for c in reader.connections if c.topic == self.topic]
+            for conn, t_bag, raw in reader.messages(connections=conns):
+                try:
+                    msg = reader.deserialize(raw, conn.msgtype)
+                    img = image_from_msg(msg, conn.msgtype)
+                except Exception as e:  # one bad message: counted, the stream goes on
+                    if stats is not None:
+                        stats["bad_messages"] += 1
+                        log.warning("%s message %d skipped: %s", self.topic, index, e)
+                    index += 1
+                    continue
+                yield img, _stamp_ns(msg, t_bag), index
+                index += 1
 
     def _camera_info(self, topics: list[dict]) -> dict | None:
         """The first CameraInfo of the topic's namespace (``/cam/image_raw`` -> ``/cam/camera_info``)."""
@@ -180,49 +241,17 @@ class BagSource(FrameSource):
                 }
         return None
 
-    def _undistort(self, img: np.ndarray) -> np.ndarray:
-        ci = self.camera_info
-        if not self.undistort or ci is None or not np.any(ci["D"]):
-            return img
-        if self._maps is None:
-            h, w = img.shape[:2]
-            K, D = np.array(ci["K"]), np.array(ci["D"])
-            if (ci["width"], ci["height"]) not in ((w, h), (0, 0)):
-                s = w / ci["width"]
-                K = K * [[s], [s], [1]]  # CameraInfo of another resolution: scale it
-            fisheye = ci["distortion_model"] in ("equidistant", "fisheye")
-            if fisheye:
-                Kn = cv2.fisheye.estimateNewCameraMatrixForUndistortRectify(K, D[:4], (w, h), np.eye(3), balance=0.0)
-            else:
-                Kn, _ = cv2.getOptimalNewCameraMatrix(K, D, (w, h), 0.0, (w, h))
-            f = float(max(Kn[0, 0], Kn[1, 1]))  # square pixels, every output pixel valid
-            Kn = np.array([[f, 0, K[0, 2]], [0, f, K[1, 2]], [0, 0, 1.0]])
-            init = cv2.fisheye.initUndistortRectifyMap if fisheye else cv2.initUndistortRectifyMap
-            self._maps = init(K, D[:4] if fisheye else D, np.eye(3), Kn, (w, h), cv2.CV_32FC1)
-            self.stats["undistorted_K"] = Kn.tolist()
-        return cv2.remap(img, *self._maps, cv2.INTER_LINEAR)
-
     def __iter__(self):
-        reader = _reader(self.path)
-        index = 0
         try:
-            with reader:
-                conns = [c for c in reader.connections if c.topic == self.topic]
-                for conn, t_bag, raw in reader.messages(connections=conns):
-                    try:
-                        msg = reader.deserialize(raw, conn.msgtype)
-                        img = self._undistort(image_from_msg(msg, conn.msgtype))
-                    except Exception as e:  # one bad message: counted, the stream goes on
-                        self.stats["bad_messages"] += 1
-                        log.warning("%s message %d skipped: %s", self.topic, index, e)
-                        index += 1
-                        continue
-                    self.stats["frames"] += 1
-                    yield Frame(img, _stamp_ns(msg, t_bag), index)
-                    index += 1
+            for img, t_ns, index in self._images(self.stats):
+                if self._undistorter is not None:
+                    img = self._undistorter(img)
+                self.stats["frames"] += 1
+                yield Frame(img, t_ns, index)
         except SourceError:
             raise
         except Exception as e:  # a truncated or damaged bag: what came before is kept by the caller
+            n = self.stats["frames"] + self.stats["bad_messages"]
             raise SourceError(
-                f"{str(self.path)!r} died after {index} messages of {self.topic} ({type(e).__name__}: {e})"
+                f"{str(self.path)!r} died after {n} messages of {self.topic} ({type(e).__name__}: {e})"
             ) from None

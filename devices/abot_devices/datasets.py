@@ -24,6 +24,8 @@ from abot_edge.errors import SourceError
 from abot_edge.se3 import make_T, quat_xyzw_to_rot
 from abot_edge.source import Frame, FrameSource
 
+from .calibration import Calibration, Undistorter
+
 log = logging.getLogger(__name__)
 LAYOUTS = ("sevenscenes", "tartanair", "euroc", "kitti", "tum")
 IMAGE_EXT = (".png", ".jpg", ".jpeg")
@@ -155,7 +157,7 @@ class PosedLayout(FrameSource):
     def image(self, i: int) -> np.ndarray | None:
         img = imread_rgb(self.images[i])
         if img is not None and self.undistort is not None:
-            img = cv2.remap(img, *self.undistort, cv2.INTER_LINEAR)
+            img = self.undistort(img)
         return img
 
     def depth_m(self, i: int) -> np.ndarray | None:
@@ -169,7 +171,7 @@ class PosedLayout(FrameSource):
         d = d.astype(np.float32) * (1.0 if p.suffix == ".npy" else self.depth_scale)
         d[~np.isfinite(d) | (d >= self.depth_max_m) | (d < 0)] = 0
         if self.undistort is not None:
-            d = cv2.remap(d, *self.undistort, cv2.INTER_NEAREST)
+            d = self.undistort(d, cv2.INTER_NEAREST)
         return d
 
     @property
@@ -211,16 +213,12 @@ class PosedLayout(FrameSource):
             yield Frame(img, int(self.t_ns[i]), i)
 
     def _set_undistort(self, size_wh: tuple[int, int], dist: np.ndarray) -> None:
-        """Undistort to a pinhole of the same size (every output pixel valid: alpha 0)."""
+        """Undistort to a pinhole of the same size (``calibration.Undistorter``:
+        square pixels, every output pixel valid)."""
         if not np.any(dist):
             return
-        K_opt, _ = cv2.getOptimalNewCameraMatrix(self.K_px, dist, size_wh, 0.0, size_wh)
-        # square pixels (the model has never seen anisotropic ones): the larger
-        # focal of the all-valid pinhole, about the original principal point
-        f = float(max(K_opt[0, 0], K_opt[1, 1]))
-        K_new = _K(f, f, self.K_px[0, 2], self.K_px[1, 2])
-        self.undistort = cv2.initUndistortRectifyMap(self.K_px, dist, None, K_new, size_wh, cv2.CV_32FC1)
-        self.K_px = K_new
+        self.undistort = Undistorter(Calibration(self.K_px, dist, size_wh, origin=f"{self.layout} {self.root}"))
+        self.K_px = self.undistort.K
 
 
 class SevenScenes(PosedLayout):

@@ -2,6 +2,11 @@
 timestamps, read from a non-blocking bounded queue (the oldest frame is
 dropped when the consumer falls behind; drops counted from sequence gaps).
 
+The camera's factory calibration (read from the device when it opens,
+scaled and cropped to the requested size by DepthAI) gives ``focal_px`` and
+undistorts the frames to a pinhole (``calibration.Undistorter``); a
+``Calibration`` passed in takes its place.
+
 Without hardware the same queue and conversion code runs on a host-only
 pipeline (``dai.Pipeline(False)``) fed by ``FrameFeeder``, a ThreadedHostNode
 that sends recorded frames as ImgFrames (used by the tests and for replay).
@@ -17,6 +22,8 @@ import cv2
 import numpy as np
 from abot_edge.errors import SourceError
 from abot_edge.source import Frame, FrameSource
+
+from .calibration import Calibration, Undistorter
 
 log = logging.getLogger(__name__)
 
@@ -59,12 +66,26 @@ def make_feeder_class():
     return FrameFeeder
 
 
+def calibration_from_dai(handler, width: int, height: int, socket=None) -> Calibration:
+    """A DepthAI ``CalibrationHandler``'s camera (``CAM_A`` unless ``socket``)
+    at the ``width x height`` output the Camera node gives (scaled to cover,
+    then cropped, as ``requestOutput`` does)."""
+    dai = _dai()
+    socket = dai.CameraBoardSocket.CAM_A if socket is None else socket
+    K = np.array(handler.getCameraIntrinsics(socket, width, height, keepAspectRatio=True), np.float64)
+    D = np.array(handler.getDistortionCoefficients(socket), np.float64)
+    fisheye = handler.getDistortionModel(socket) == dai.CameraModel.Fisheye
+    return Calibration(K, D[:4] if fisheye else D, (width, height), fisheye, f"OAK calibration {socket}")
+
+
 class OakSource(FrameSource):
     """``with OakSource(width=640, height=400, fps=30) as cam: for f in cam: ...``
 
     ``device_id``: MXID or IP of a specific device (None: the first found).
     ``feed``: list of (RGB image, t_ns) to replay through a host-only
-    pipeline instead of a camera (no hardware needed).
+    pipeline instead of a camera (no hardware needed). ``calibration``: the
+    camera's, in place of the device's own (a replay has none unless given);
+    ``undistort=False`` streams the frames as the camera gives them.
     """
 
     def __init__(
@@ -77,13 +98,32 @@ class OakSource(FrameSource):
         stall_timeout_s: float = 5.0,
         feed: list | None = None,
         feed_period_s: float = 0.0,
+        calibration: Calibration | None = None,
+        undistort: bool = True,
     ):
         self.device_id, self.size, self.fps = device_id, (width, height), fps
         self.queue_size, self.stall_timeout_s = queue_size, stall_timeout_s
         self.feed, self.feed_period_s = feed, feed_period_s
         self.live = feed is None  # a camera: run steps frame by frame (no lookahead)
         self.pipeline = self.queue = None
+        self.calibration, self.undistort = calibration, undistort
+        self._undistorter = None
         self.stats = {"frames": 0, "dropped": 0}
+        if calibration is not None:
+            self._calibrate(calibration)
+
+    def _calibrate(self, calib: Calibration) -> None:
+        self.calibration = calib
+        self.stats["calibration"] = calib.to_dict()
+        if self.undistort:
+            self._undistorter = Undistorter(calib)
+
+    @property
+    def focal_px(self) -> float | None:
+        """fx of the frames as they come out (a camera: known once it is open)."""
+        if self._undistorter is not None:
+            return self._undistorter.focal_px
+        return None if self.calibration is None else float(self.calibration.K[0, 0])
 
     def open(self) -> OakSource:
         dai = _dai()
@@ -104,6 +144,12 @@ class OakSource(FrameSource):
                     f"no OAK device {'(' + self.device_id + ') ' if self.device_id else ''}found ({e}); plug one in "
                     "(USB3 cable, udev rules for 03e7), or use webcam:N / a file / sim"
                 ) from None
+            if self.calibration is None:
+                try:
+                    handler = self.pipeline.getDefaultDevice().readCalibration()
+                    self._calibrate(calibration_from_dai(handler, *self.size))
+                except (RuntimeError, SourceError) as e:  # an uncalibrated board still streams
+                    log.warning("OAK: no usable factory calibration (%s); the frames stay as they come", e)
             cam = self.pipeline.create(dai.node.Camera).build(dai.CameraBoardSocket.CAM_A)
             out = cam.requestOutput(self.size, dai.ImgFrame.Type.BGR888i, fps=self.fps)
         self.queue = out.createOutputQueue(maxSize=self.queue_size, blocking=False)
@@ -140,6 +186,8 @@ class OakSource(FrameSource):
                 self.stats["dropped"] += seq
             last_seq = seq
             img = cv2.cvtColor(msg.getCvFrame(), cv2.COLOR_BGR2RGB)
+            if self._undistorter is not None:
+                img = self._undistorter(img)
             t_ns = int(msg.getTimestampDevice() / datetime.timedelta(microseconds=1)) * 1000
             self.stats["frames"] += 1
             yield Frame(np.ascontiguousarray(img), t_ns, seq)

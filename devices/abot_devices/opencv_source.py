@@ -11,6 +11,7 @@ import cv2
 from abot_edge.errors import SourceError
 from abot_edge.source import Frame, FrameSource
 
+from .calibration import Calibrated, Calibration, load_calibration
 from .datasets import imread_rgb
 
 log = logging.getLogger(__name__)
@@ -128,14 +129,36 @@ class OpenCVSource(FrameSource):
             index += 1
 
 
-def open_source(spec: str, layout: str | None = None, topic: str | None = None) -> FrameSource:
+def open_source(
+    spec: str, layout: str | None = None, topic: str | None = None, calibration: str | Calibration | None = None
+) -> FrameSource:
     """``file.mp4`` | ``dir/`` | ``webcam:N`` | ``rtsp://...`` | ``http(s)://...`` |
-    ``sim[:SCENE[:TRAJ]][?frames=N,seed=S,fps=F]``.
+    ``oak[:ID]`` | a ROS bag / MCAP file | ``sim[:SCENE[:TRAJ]][?frames=N,seed=S,fps=F]``.
 
     A folder in a dataset layout (7-Scenes, TartanAir, EuRoC, KITTI, TUM RGB-D;
     ``datasets.LAYOUTS``), optionally ``DIR@A:B[:S]``, streams its colour frames
     with their timestamps and ground truth; ``layout="folder"`` reads any
-    folder as plain images, ``layout=NAME`` forces a layout."""
+    folder as plain images, ``layout=NAME`` forces a layout. ``calibration``:
+    the camera's (a ``Calibration`` or a file for ``load_calibration``): the
+    frames come undistorted and the source knows its ``focal_px``; for a bag
+    it replaces the CameraInfo, for an OAK the factory calibration; the
+    dataset layouts and the simulator carry their own and refuse one."""
+    if isinstance(calibration, (str, Path)):
+        calibration = load_calibration(calibration)
+    src = _open(spec, layout, topic, calibration)
+    if calibration is not None and not isinstance(src, _takes_calibration()):
+        src = Calibrated(src, calibration)  # refuses a source with its own intrinsics
+    return src
+
+
+def _takes_calibration() -> tuple[type, ...]:
+    from .bag import BagSource
+    from .oak import OakSource
+
+    return BagSource, OakSource
+
+
+def _open(spec: str, layout: str | None, topic: str | None, calibration: Calibration | None) -> FrameSource:
     if spec.startswith("webcam:"):
         try:
             return OpenCVSource(int(spec.split(":", 1)[1]), live=True)
@@ -153,12 +176,12 @@ def open_source(spec: str, layout: str | None = None, topic: str | None = None) 
     if spec == "oak" or spec.startswith("oak:"):
         from .oak import OakSource
 
-        return OakSource(device_id=spec.split(":", 1)[1] or None if ":" in spec else None)
+        return OakSource(device_id=spec.split(":", 1)[1] or None if ":" in spec else None, calibration=calibration)
     from .bag import BagSource, is_bag
     from .datasets import detect_layout, open_layout, parse_range
 
     if is_bag(Path(spec)):
-        return BagSource(spec, topic)
+        return BagSource(spec, topic, calibration=calibration)
     if topic is not None:
         raise SourceError(f"--topic {topic!r} is for ROS bags and MCAP files; {spec!r} is not one")
 

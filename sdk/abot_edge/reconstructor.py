@@ -232,8 +232,8 @@ class StreamingReconstructor:
         self.step_filter = StepLengthFilter(step_smooth_s) if step_smooth_s else None
         if focal_px is not None and not (np.isfinite(focal_px) and focal_px > 0):
             raise InputError(f"{focal_px=} must be a positive number of pixels (None: the model's own)")
-        self.focal_px = None if focal_px is None else float(focal_px)
-        self._focal_in: float | None = None  # focal_px fitted to the input, for the last admitted frame's size
+        self.focal_px: float | None = None
+        self.set_focal(focal_px)
         if track_refine is not None and track_refine.window_scale_tau_s > 0 and self.step_filter is None:
             raise InputError("the window's scale (window_scale_tau_s) is a gain in the step filter: set step_smooth_s")
         self.rc = RuntimeConfig(provider=provider, threads=threads, fallback_to_cpu=fallback_to_cpu)
@@ -337,6 +337,16 @@ class StreamingReconstructor:
         self.index = 0
 
     # -------------------------------------------------------------- control
+    def set_focal(self, focal_px: float | None) -> None:
+        """The camera's focal (``focal_px`` as the constructor takes it) from
+        the next frame admitted on: for a camera whose calibration is known
+        only once it is open. None: the model's own from then on."""
+        if focal_px is not None and not (np.isfinite(focal_px) and focal_px > 0):
+            raise InputError(f"{focal_px=} must be a positive number of pixels (None: the model's own)")
+        self.focal_px = None if focal_px is None else float(focal_px)
+        self._focal_in: float | None = None  # focal_px fitted to the input, for frames of _focal_size
+        self._focal_size: tuple[int, int] | None = None
+
     def reset(self) -> None:
         """Start a new stream: empty cache, identity pose, frame index 0."""
         if self._streaming:
@@ -427,14 +437,14 @@ class StreamingReconstructor:
             raise InputError("step() after close()")
         if self._streaming:
             raise InputError("step() while stream() is running: one frame feed at a time")
-        frame, gray = self._admit(image, timestamp)
+        frame, gray, focal = self._admit(image, timestamp)
         slot = self.index % 2
         klt = self._submit_back(self._submit_tracks(gray))
         lat = {"encoder": self._encode(frame, slot, first=self.index == 0)}
         cur, T_prev_cur, dw, ds = self._decode(slot, lat)
         res, want = self._pose(T_prev_cur, dw, ds, slot, gray, klt, frame, timestamp, lat, dense)
         if self._dense is not None and (want or self.track_cfg is not None):
-            self._dense_outputs(res, cur, gray, want)
+            self._dense_outputs(res, cur, gray, focal, want)
         return res
 
     def stream(self, frames: Iterable, limit: int | None = None) -> Iterator[tuple[object, FrameResult]]:
@@ -482,14 +492,14 @@ class StreamingReconstructor:
                 pos[0] += 1
                 image, ts, tag = _unpack_item(item, pos[0] - 1)
                 try:
-                    frame, gray = self._admit(image, ts)
+                    frame, gray, focal = self._admit(image, ts)
                 except InputError as e:
                     log.warning("frame %s skipped: %s", tag, e)
                     continue
                 slot, first = pos[1] % 2, pos[1] == 0
                 pos[1] += 1
                 klt = self._submit_tracks(gray)
-                return tag, ts, frame, gray, slot, klt, self._encode(frame, slot, first)
+                return tag, ts, frame, gray, focal, slot, klt, self._encode(frame, slot, first)
             return None
 
         self._streaming = True
@@ -508,7 +518,7 @@ class StreamingReconstructor:
                     raise
                 if item is None:
                     break
-                tag, ts, frame, gray, slot, klt, enc_ms = item
+                tag, ts, frame, gray, focal, slot, klt, enc_ms = item
                 klt = self._submit_back(klt)  # the previous frame's pose is in the chain now
                 last = (gray, ts if ts is not None else last[1])
                 nxt = enc_pool.submit(encode_next)
@@ -520,7 +530,7 @@ class StreamingReconstructor:
                 res, want = self._pose(T_prev_cur, dw, ds, slot, gray, klt, frame, ts, lat, None)
                 job = None
                 if self._dense is not None and (want or self.track_cfg is not None):
-                    job = dense_pool.submit(self._dense_outputs, res, cur, gray, want)
+                    job = dense_pool.submit(self._dense_outputs, res, cur, gray, focal, want)
                 pending = (tag, res, job)
                 if done is not None:
                     yield done
@@ -539,9 +549,11 @@ class StreamingReconstructor:
             finally:
                 self._streaming = False
 
-    def _admit(self, image, timestamp: float | None) -> tuple[np.ndarray, np.ndarray | None]:
+    def _admit(self, image, timestamp: float | None) -> tuple[np.ndarray, np.ndarray | None, float | None]:
         """Check a frame's timestamp and prepare it (``_prepare``); a bad one
-        raises ``InputError`` and is counted as skipped, the stream untouched."""
+        raises ``InputError`` and is counted as skipped, the stream untouched.
+        -> (input frame, track image, the camera's focal fitted to the input
+        or None)."""
         if timestamp is not None:
             if not np.isfinite(timestamp):
                 self.stats["skipped"] += 1
@@ -557,12 +569,12 @@ class StreamingReconstructor:
         size = np.shape(image)[:2]
         if self._last_size is not None and size != self._last_size:
             self.stats["size_changes"] += 1
-        if self.focal_px is not None and size != self._last_size:
+        if self.focal_px is not None and size != self._focal_size:
             _, _, new_w, _, _ = fit_geometry(size[0], size[1], self.H, self.W, self.package.input_fit)
-            self._focal_in = self.focal_px * new_w / size[1]
+            self._focal_in, self._focal_size = self.focal_px * new_w / size[1], size
         self._last_size = size
         self._admit_ts = timestamp if timestamp is not None else self._admit_ts
-        return frame, gray
+        return frame, gray, None if self.focal_px is None else self._focal_in
 
     def _submit_tracks(self, gray):
         """Start the KLT tracks from the previous admitted frame to this one
@@ -670,17 +682,16 @@ class StreamingReconstructor:
         self.stats["frames"] += 1
         return res, want
 
-    def _dense_outputs(self, res: FrameResult, cur, gray, want: bool) -> None:
+    def _dense_outputs(self, res: FrameResult, cur, gray, focal: float | None, want: bool) -> None:
         """The dense head on this frame's hidden tokens: the point map and
-        confidence into ``res`` when wanted, and the depth and fitted focal
-        the next frame's tracks lift their corners with."""
+        confidence into ``res`` when wanted, and the depth and focal (the
+        camera's fitted to this frame's input, from ``_admit``; None: the
+        model's) the next frame's tracks lift their corners with."""
         self._dense.bind({"hidden": cur}, self._dense_out)
         res.latency_ms["dense_head"] = self._dense.run()
         conf = 1.0 / (1.0 + np.exp(-self._conf[0]))
         if self.track_cfg is not None:
-            # the camera's own focal (a frame of another size mid-stream: from its admission), else the model's,
-            # fitted to its points (the confident ones)
-            focal = self._focal_in
+            # the camera's own focal, else the model's, fitted to its points (the confident ones)
             if focal is None:
                 focal = focal_from_points(self._points[0], conf >= 0.25 * np.median(conf))
             self._track_prev = (gray, self._points[0][..., 2].copy(), focal)

@@ -74,7 +74,9 @@ def _info(ts, K, w, h, t_ns, D=(0.0, 0.0, 0.0, 0.0, 0.0)):
     )
 
 
-def write_bag(path, frames, kind="rgb8", ros=2, storage=StoragePlugin.SQLITE3, bad=(), info=True, extra_topic=False):
+def write_bag(
+    path, frames, kind="rgb8", ros=2, storage=StoragePlugin.SQLITE3, bad=(), info=True, extra_topic=False, **info_kw
+):
     imgs, K = frames
     ts = get_typestore(Stores.ROS1_NOETIC if ros == 1 else Stores.ROS2_HUMBLE)
     mt = "sensor_msgs/msg/CompressedImage" if kind == "compressed" else "sensor_msgs/msg/Image"
@@ -88,7 +90,9 @@ def write_bag(path, frames, kind="rgb8", ros=2, storage=StoragePlugin.SQLITE3, b
         for i, img in enumerate(imgs):
             t = T0 + i * 66_666_667
             if c_inf is not None:
-                w.write(c_inf, t, ser(_info(ts, K, img.shape[1], img.shape[0], t), c_inf.msgtype))
+                iw, ih = info_kw.get("wh") or (img.shape[1], img.shape[0])
+                msg = _info(ts, K, iw, ih, t, **({"D": info_kw["D"]} if "D" in info_kw else {}))
+                w.write(c_inf, t, ser(msg, c_inf.msgtype))
             w.write(c_img, t + 5_000_000, ser(_msgs(ts, img, kind, t, bad=i in bad), mt))
             if c_x is not None:
                 w.write(c_x, t, ser(ts.types["std_msgs/msg/String"](data="x"), "std_msgs/msg/String"))
@@ -118,6 +122,32 @@ def test_bag_streams_the_frames_with_header_stamps_and_camera_info(tmp_path, fra
     assert {t["topic"] for t in list_topics(path)} == {topic, "/cam/camera_info"}
 
 
+@pytest.mark.parametrize("wh", [None, (0, 0)])
+def test_camera_info_gives_the_focal_and_undistorts_and_a_calibration_replaces_it(tmp_path, frames, wh):
+    """A CameraInfo with distortion: the frames come undistorted (the shared
+    ``Undistorter``) and ``focal_px`` is its pinhole's, known before the
+    first frame (a CameraInfo that leaves its size at 0 x 0: the frames');
+    a calibration passed in takes the CameraInfo's place."""
+    from abot_devices.calibration import Calibration, Undistorter
+
+    imgs, K = frames
+    D = (-0.12, 0.02, 0.0, 0.0, 0.0)
+    write_bag(tmp_path / "rec.bag", frames, "rgb8", 1, D=D, wh=wh)
+    src = BagSource(tmp_path / "rec.bag")
+    und = Undistorter(Calibration(K, D, (96, 64)))
+    assert src.focal_px == pytest.approx(und.focal_px) and und.focal_px != pytest.approx(K[0, 0], rel=1e-3)
+    got = list(src)
+    assert len(got) == N and src.stats["undistorted_K"] == und.K.tolist()
+    for f, raw in zip(got, imgs, strict=True):
+        np.testing.assert_array_equal(f.image, und(raw))
+        assert not np.array_equal(f.image, raw)
+    mine = Calibration(K * [[1.1], [1.1], [1]], np.zeros(5), (96, 64), origin="mine.yaml")
+    src = open_source(str(tmp_path / "rec.bag"), calibration=mine)
+    assert src.focal_px == pytest.approx(1.1 * K[0, 0]) and src.stats["calibration"]["origin"] == "mine.yaml"
+    assert all(np.array_equal(f.image, raw) for f, raw in zip(src, imgs, strict=True))
+    assert BagSource(tmp_path / "rec.bag", undistort=False).focal_px == pytest.approx(K[0, 0])
+
+
 def test_a_bare_mcap_file_reads_like_its_bag(tmp_path, frames):
     write_bag(tmp_path / "r2", frames, "rgb8", 2, StoragePlugin.MCAP)
     (mcap,) = (tmp_path / "r2").glob("*.mcap")
@@ -135,13 +165,16 @@ def test_run_on_a_bag_equals_run_on_the_same_frames_as_a_folder(tiny_package, tm
         lines.append(f"{i:04d}.png {T0 + i * 66_666_667}")
     (folder / "timestamps.txt").write_text("\n".join(lines) + "\n")
     outs = []
-    for src in (tmp_path / "rec.bag", folder):
+    # the bag's CameraInfo gives the track solve its focal (--focal auto); the folder is told it
+    for src, focal in ((tmp_path / "rec.bag", "auto"), (folder, str(frames[1][0, 0]))):
         out = tmp_path / f"out_{src.name}"
-        assert main(["run", str(src), "--model", str(tiny_package), "--out", str(out), "--pose-only"]) == 0
+        argv = ["run", str(src), "--model", str(tiny_package), "--out", str(out), "--pose-only", "--focal", focal]
+        assert main(argv) == 0
         outs.append((out / "trajectory_tum.txt").read_text())
     assert outs[0] == outs[1] and len(outs[0].splitlines()) >= N
     s = json.loads((tmp_path / "out_rec.bag" / "summary.json").read_text())
     assert s["source_stats"]["topic"] == "/cam/image_raw" and s["source_stats"]["camera_info"]["width"] == 96
+    assert s["focal_from"] == "camera" and s["focal_px"] == pytest.approx(frames[1][0, 0])
 
 
 def test_bad_messages_are_counted_and_a_bag_that_dies_keeps_what_came_before(

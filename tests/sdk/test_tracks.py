@@ -500,3 +500,38 @@ def test_the_cameras_focal_fitted_to_the_input_is_what_the_track_solve_works_at(
     for bad in (0.0, -5.0, float("nan")):
         with pytest.raises(InputError, match="focal_px"):
             StreamingReconstructor(tiny_package, focal_px=bad)
+
+
+def test_each_frame_keeps_its_own_fitted_focal_through_a_size_change_and_set_focal(tiny_package):
+    """A stream that changes frame size mid-way: every frame's tracks lift the
+    frame before on that frame's own fitted focal, in ``stream`` (where the
+    next frame is admitted before this one's dense head runs) as in ``step``;
+    ``set_focal`` takes effect from the next frame admitted."""
+    from abot_edge.preprocess import fit_geometry
+
+    cam = SimCamera("room", "handheld", n_frames=8, width=448, height=252, seed=22)
+    imgs = [f.image for f in cam]
+    mixed = imgs[:4] + [cv2.resize(im, (320, 240)) for im in imgs[4:]]
+    f = cam.focal_px
+    kw = {"pose_only": True, "track_refine": "direction"}
+    with StreamingReconstructor(tiny_package, focal_px=f, **kw) as rec:
+        H, W, fit = rec.H, rec.W, rec.package.input_fit
+
+        def fitted(h, w):
+            return f * fit_geometry(h, w, H, W, fit)[2] / w
+
+        stepped = [rec.step(im, timestamp=i / 15) for i, im in enumerate(mixed)]
+        rec.reset()
+        streamed = [r for _, r in rec.stream((im, i / 15) for i, im in enumerate(mixed))]
+    want = [fitted(252, 448)] * 4 + [fitted(240, 320)] * 3  # frame i reports frame i - 1's
+    for out in (stepped, streamed):
+        assert [r.tracks["focal_px"] for r in out[1:]] == pytest.approx(want, rel=1e-12)
+    assert fitted(252, 448) != pytest.approx(fitted(240, 320), rel=1e-3)
+    with StreamingReconstructor(tiny_package, **kw) as rec:
+        out = [rec.step(im) for im in imgs[:3]]
+        rec.set_focal(f)
+        out += [rec.step(im) for im in imgs[3:6]]
+        with pytest.raises(InputError, match="focal_px"):
+            rec.set_focal(-1.0)
+    assert all(r.tracks["focal_px"] != pytest.approx(fitted(252, 448), rel=1e-3) for r in out[1:3])
+    assert [r.tracks["focal_px"] for r in out[4:]] == pytest.approx([fitted(252, 448)] * 2, rel=1e-12)
