@@ -25,6 +25,7 @@ RUN_DEFAULTS: dict = {
     "real_share": 0.5,
     "real_interval": None,
     "augment": 0.0,
+    "roll": 0.0,
     "fov": None,
     "hold": 0.0,
     "reinit": None,
@@ -179,9 +180,9 @@ def _sim_extras(o: dict) -> dict:
 
 def _with_real(o: dict, sim, cfg, clip_len: int, seed: int):
     """``sim`` alone, or mixed with ``real`` recordings and augmented (``augment``)."""
-    if not o["real"] and o["augment"] <= 0:
+    if not o["real"] and o["augment"] <= 0 and o["roll"] <= 0:
         return sim
-    from abot_export.train.real import Augment, Mixed, RealClips
+    from abot_export.train.real import Augment, Mixed, RealClips, RollAugment
 
     aug = Augment(o["augment"]) if o["augment"] > 0 else None
     rank = int(os.environ.get("RANK", 0))
@@ -202,7 +203,8 @@ def _with_real(o: dict, sim, cfg, clip_len: int, seed: int):
             )
         except ValueError as e:
             raise AbotEdgeError(f"--real: {e}") from None
-    return Mixed(sim, real, o["real_share"], rng_seed=seed + rank, augment=aug)
+    roll = RollAugment(0.5, o["roll"]) if o["roll"] > 0 else None
+    return Mixed(sim, real, o["real_share"], rng_seed=seed + rank, augment=aug, roll=roll)
 
 
 def _probe_beside(init: str | None) -> Path | None:
@@ -328,6 +330,14 @@ def add_commands(sub) -> None:
         default=None,
         help="probability of photometric sim-to-real augmentation per clip (exposure, gamma, white balance, "
         "noise, blur, JPEG, vignetting, grey)",
+    )
+    t.add_argument(
+        "--roll",
+        type=float,
+        default=None,
+        metavar="DEG",
+        help="turn half of the clips (simulated and real) about the optical axis, a random walk of DEG per frame "
+        "(images, depth and poses alike; the model hardly sees roll otherwise: docs/training_log.md)",
     )
     t.add_argument("--fov", default=None, help="LO,HI: the simulated camera's horizontal field of view in degrees")
     t.add_argument("--hold", type=float, default=None, help="probability that the camera stops inside a clip")

@@ -93,7 +93,12 @@ WINDOW_FRAMES = 10  # the oldest frame of the model's KV window (11 frames) befo
 
 @dataclass(frozen=True)
 class TrackConfig:
-    """``sigma_px``: tracking noise (px). ``depth_rel``: the model depth's
+    """Corners: up to ``max_corners`` Shi-Tomasi corners of at least
+    ``quality`` of the strongest, ``min_distance_px`` apart; where that finds
+    fewer than ``few_corners`` (a low-texture frame: bare walls, a road) the
+    frame is searched again down to ``quality_few`` (0: never).
+
+    ``sigma_px``: tracking noise (px). ``depth_rel``: the model depth's
     relative standard deviation. The model pose's standard deviations:
     ``prior_rot_rad`` per axis; across its translation direction
     ``prior_trans_rel`` x step length + ``prior_trans_m``, along it
@@ -157,6 +162,8 @@ class TrackConfig:
     mode: str = "direction"
     max_corners: int = 400
     quality: float = 0.01
+    few_corners: int = 100
+    quality_few: float = 0.001
     min_distance_px: int = 5
     window_px: int = 15
     levels: int = 3
@@ -201,6 +208,10 @@ class TrackConfig:
             raise ValueError(f"window_scale_tau_s={self.window_scale_tau_s!r} must be seconds >= 0 (0: off)")
         if self.window_scale_tau_s > 0 and self.window_frames == 0:
             raise ValueError("window_scale_tau_s needs the window depth (window_frames > 0)")
+        if not (isinstance(self.few_corners, int) and self.few_corners >= 0):
+            raise ValueError(f"few_corners={self.few_corners!r} must be a whole number of corners (0: never)")
+        if self.few_corners and not (0 < self.quality_few <= self.quality):
+            raise ValueError(f"quality_few={self.quality_few!r} must be in (0, quality={self.quality}]")
 
     def scale_for(self, h: int, w: int, H: int, W: int) -> int:
         """The factor over the ``H x W`` model input the tracks of a ``h x w``
@@ -282,6 +293,8 @@ def klt_tracks(
     if gray_prev.shape != gray_cur.shape:
         return empty, empty
     p0 = cv2.goodFeaturesToTrack(gray_prev, cfg.max_corners, cfg.quality, cfg.min_distance_px * scale)
+    if cfg.few_corners and (p0 is None or len(p0) < cfg.few_corners):  # a low-texture frame: fainter corners too
+        p0 = cv2.goodFeaturesToTrack(gray_prev, cfg.max_corners, cfg.quality_few, cfg.min_distance_px * scale)
     if p0 is None:
         return empty, empty
     p1, ok = _lk_both_ways(gray_prev, gray_cur, p0, cfg, scale)

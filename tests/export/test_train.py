@@ -563,6 +563,53 @@ def test_augment_changes_a_clip_consistently_and_hold_repeats_frames(rng):
     assert apply_hold(list(range(10)), rng, 0.0) == list(range(10))
 
 
+def _warp_error(clip, i, j) -> float:
+    """Frame i sampled at frame j's pixels lifted by j's depth and moved by the
+    clip's relative pose: the mean photometric error (0-1 gray)."""
+    img = clip["images"][0].mean(1).numpy()  # [S, H, W]
+    d, K, T = clip["depth"][0][j].numpy(), clip["K"][0].double().numpy(), clip["T_world_cam"][0].numpy()
+    H, W = d.shape
+    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    X = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K[j]).T * d[..., None]
+    T_ij = np.linalg.inv(T[i]) @ T[j]
+    p = (X @ T_ij[:3, :3].T + T_ij[:3, 3]) @ K[i].T
+    z = p[..., 2]
+    ok = (d > 0) & (z > 0.05)
+    uu, vv = p[..., 0] / np.where(ok, z, 1) - 0.5, p[..., 1] / np.where(ok, z, 1) - 0.5
+    ok &= (uu >= 0) & (uu < W - 1) & (vv >= 0) & (vv < H - 1)
+    import cv2
+
+    warped = cv2.remap(img[i].astype(np.float32), uu.astype(np.float32), vv.astype(np.float32), cv2.INTER_LINEAR)
+    return float(np.abs(warped - img[j])[ok].mean())
+
+
+def test_roll_augmentation_turns_images_depth_and_poses_alike():
+    """A simulated clip turned about the optical axis (RollAugment): frame i
+    warped into frame j by the turned depth and poses matches as well as the
+    untouched clip does, and far better than the turned images with the
+    untouched poses; the relative poses gain the roll drawn and the focal
+    the zoom that hides the borders."""
+    from abot_export.train.real import RollAugment
+
+    clip = SimClips(224, 126, 4, seed_base=90, seqs_live=1, frames_per_seq=12, interval=(1, 1)).next_clip()
+    turned = RollAugment(1.0, 5.0)(clip, np.random.default_rng(1))
+    pairs = [(0, 1), (1, 2), (2, 3)]
+    plain = np.mean([_warp_error(clip, i, j) for i, j in pairs])
+    good = np.mean([_warp_error(turned, i, j) for i, j in pairs])
+    wrong = np.mean([_warp_error({**turned, "T_world_cam": clip["T_world_cam"]}, i, j) for i, j in pairs])
+    assert good < 1.2 * plain and wrong > 1.6 * good, (plain, good, wrong)  # measured 0.0174, 0.0135, 0.026
+    zoom = float(turned["K"][0, 0, 0, 0] / clip["K"][0, 0, 0, 0])
+    assert 1.0 < zoom < 1.5 and torch.allclose(turned["K"][0, :, 0, 2], clip["K"][0, :, 0, 2])
+    rolls = []
+    for T in (clip["T_world_cam"][0], turned["T_world_cam"][0]):
+        R = [(torch.linalg.inv(T[k]) @ T[k + 1])[:3, :3].numpy() for k in range(3)]
+        rolls.append([np.arctan2(r[1, 0], r[0, 0]) for r in R])
+    assert np.degrees(np.abs(np.subtract(rolls[1], rolls[0]))).max() > 0.5
+    assert RollAugment(0.0, 3.0)(clip, np.random.default_rng(1)) is clip
+    with pytest.raises(ValueError, match="roll"):
+        RollAugment(0.5, 0.0)
+
+
 def test_sim_field_of_view_is_drawn_per_sequence_from_its_seed():
     a = SimClips(56, 32, 3, seed_base=90, seqs_live=2, frames_per_seq=8, fov=(45, 100))
     b = SimClips(56, 32, 3, seed_base=90, seqs_live=2, frames_per_seq=8, fov=(45, 100))

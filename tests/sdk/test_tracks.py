@@ -273,6 +273,33 @@ def test_no_texture_or_no_focal_returns_the_model_pose():
     assert klt_tracks(flat, flat, TrackConfig())[0].shape == (0, 2)
 
 
+def test_a_low_texture_frame_is_searched_again_for_fainter_corners():
+    """A bare wall (faint texture, one bright edge that sets the corner
+    quality's scale): fewer than ``few_corners`` corners at ``quality``,
+    so the frame is searched down to ``quality_few`` and gives several times
+    the tracks, all of them right; a textured frame gets the same tracks as
+    without the second search."""
+    rng = np.random.default_rng(3)
+    wall = cv2.GaussianBlur(rng.normal(128, 25, (126, 224)), (0, 0), 1.5)
+    wall[40:60, 100:140] = 250  # one strong feature
+    wall = np.clip(wall, 0, 255).astype(np.uint8)
+    shift = np.array([1.5, 0.5])
+    moved = cv2.warpAffine(wall, np.float64([[1, 0, shift[0]], [0, 1, shift[1]]]), (224, 126), flags=cv2.INTER_CUBIC)
+    once = klt_tracks(wall, moved, TrackConfig(few_corners=0))
+    twice = klt_tracks(wall, moved, TrackConfig())
+    assert len(once[0]) < TrackConfig().few_corners and len(twice[0]) > 3 * max(len(once[0]), 10)
+    assert np.median(np.linalg.norm(twice[1] - twice[0] - shift, axis=1)) < 0.1
+    textured = _pair("room", "handheld", 11)[0]
+    for x, y in zip(
+        klt_tracks(*textured, TrackConfig(few_corners=0)), klt_tracks(*textured, TrackConfig()), strict=True
+    ):
+        assert len(x) >= TrackConfig().few_corners
+        np.testing.assert_array_equal(x, y)
+    for bad in ({"few_corners": -1}, {"quality_few": 0.0}, {"quality_few": 0.05}):
+        with pytest.raises(ValueError, match="few_corners|quality_few"):
+            TrackConfig(**bad)
+
+
 def test_tracks_at_a_multiple_of_the_input_come_back_in_input_pixels_and_are_finer():
     """``klt_tracks(..., scale=k)`` on images k times the model input's size:
     the tracks in the input's pixels (a known shift of 2.4 / -1.2 px at 3x is

@@ -144,18 +144,85 @@ class RealClips:
         raise ValueError(f"no clip of {self.clip_len} posed frames found in {self.specs}")
 
 
+class RollAugment:
+    """The camera turned about its optical axis, frame by frame (a roll that
+    the simulated walks and drives hardly have and real handheld, quadruped
+    and drone footage has): with probability ``p`` per clip, frame i's image
+    and depth rotate about the principal point by theta_i, a random walk of
+    ``step_deg`` (standard deviation) per frame about the clip's mean, its
+    pose by the same roll (``T_world_cam R_z(theta_i)^T``), and the whole clip
+    is zoomed by one factor so that no frame shows a border (the focal in
+    ``K`` with it). Exact for the pinhole: a rotation about the optical axis
+    moves no point in depth."""
+
+    def __init__(self, p: float = 0.5, step_deg: float = 1.0):
+        if not (0 <= p <= 1 and step_deg > 0):
+            raise ValueError(f"roll augmentation: p={p} must be in [0, 1], step_deg={step_deg} > 0")
+        self.p, self.step = p, float(np.radians(step_deg))
+
+    def __call__(self, clip: dict[str, torch.Tensor], rng: np.random.Generator) -> dict[str, torch.Tensor]:
+        if rng.random() >= self.p:
+            return clip
+        imgs, depth, K, T = clip["images"][0], clip["depth"][0], clip["K"][0], clip["T_world_cam"][0]
+        S, _, H, W = imgs.shape
+        theta = np.cumsum(rng.normal(0.0, self.step, S))
+        theta -= theta.mean()
+        c, s_ = np.cos(theta), np.sin(theta)
+        # the zoom that keeps every output corner inside its source frame
+        corners = np.array([[W / 2, H / 2], [W / 2, -H / 2]])
+        zoom = 1.0
+        for ci, si in zip(c, s_, strict=True):
+            back = corners @ np.array([[ci, si], [-si, ci]])  # A^T d for each corner offset d
+            zoom = max(zoom, float(np.max(np.abs(back[:, 0]) / (W / 2))), float(np.max(np.abs(back[:, 1]) / (H / 2))))
+        out_img, out_d, out_K, out_T = [], [], K.clone(), T.clone()
+        for i in range(S):
+            A = zoom * np.array([[c[i], -s_[i]], [s_[i], c[i]]])
+            pp = K[i, :2, 2].double().numpy() - 0.5  # K's pixel centres are at +0.5; OpenCV's at 0
+            M = np.hstack([A, (pp - A @ pp)[:, None]])
+            im = imgs[i].permute(1, 2, 0).numpy()
+            out_img.append(cv2.warpAffine(im, M, (W, H), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT101))
+            out_d.append(cv2.warpAffine(depth[i].numpy(), M, (W, H), flags=cv2.INTER_NEAREST, borderValue=0.0))
+            out_K[i, 0, 0] *= zoom
+            out_K[i, 1, 1] *= zoom
+            R = torch.eye(4, dtype=T.dtype)
+            R[0, 0], R[0, 1], R[1, 0], R[1, 1] = c[i], -s_[i], s_[i], c[i]
+            out_T[i] = T[i] @ R.T
+        return {
+            **clip,
+            "images": torch.from_numpy(np.stack(out_img)).permute(0, 3, 1, 2)[None].contiguous(),
+            "depth": torch.from_numpy(np.stack(out_d))[None].float(),
+            "K": out_K[None],
+            "T_world_cam": out_T[None],
+        }
+
+
 class Mixed:
     """Clips drawn from ``real`` with probability ``share``, else from ``sim``
-    (whose clips get ``augment``); resumes the same stream exactly."""
+    (whose clips get ``augment``); ``roll`` turns clips of both about the
+    optical axis (``RollAugment``); resumes the same stream exactly."""
 
-    def __init__(self, sim, real: RealClips | None, share: float, rng_seed: int = 0, augment: Augment | None = None):
+    def __init__(
+        self,
+        sim,
+        real: RealClips | None,
+        share: float,
+        rng_seed: int = 0,
+        augment: Augment | None = None,
+        roll: RollAugment | None = None,
+    ):
         if real is not None and not 0 <= share <= 1:
             raise ValueError(f"{share=} must be in [0, 1]")
         self.sim, self.real, self.share, self.augment = sim, real, share if real is not None else 0.0, augment
+        self.roll = roll
         self.rng = np.random.default_rng(rng_seed + 104729)
+        self.roll_rng = np.random.default_rng(rng_seed + 7919)
         self.counts = {"real": 0, "sim": 0}
 
     def next_clip(self) -> dict[str, torch.Tensor]:
+        clip = self._next_clip()
+        return clip if self.roll is None else self.roll(clip, self.roll_rng)
+
+    def _next_clip(self) -> dict[str, torch.Tensor]:
         if self.real is not None and self.rng.random() < self.share:
             self.counts["real"] += 1
             return self.real.next_clip()
@@ -171,6 +238,7 @@ class Mixed:
     def state(self) -> dict:
         return {
             "rng": self.rng.bit_generator.state,
+            "roll_rng": self.roll_rng.bit_generator.state,
             "counts": dict(self.counts),
             "sim": self.sim.state(),
             "real": self.real.state() if self.real is not None else None,
@@ -181,6 +249,8 @@ class Mixed:
             self.sim.load_state(st)
             return
         self.rng.bit_generator.state = st["rng"]
+        if "roll_rng" in st:
+            self.roll_rng.bit_generator.state = st["roll_rng"]
         self.counts = dict(st["counts"])
         self.sim.load_state(st["sim"])
         if self.real is not None and st.get("real") is not None:
