@@ -197,3 +197,30 @@ def test_calibrated_sources_and_run_take_the_cameras_focal(tiny_package, tmp_pat
     for spec in ("sim:room:handheld?frames=3",):
         with pytest.raises(SourceError, match="carries its own intrinsics"):
             open_source(spec, calibration=str(calib))
+
+
+def test_run_takes_a_focal_the_camera_gives_only_once_it_is_open(tiny_package, tmp_path, monkeypatch):
+    """A camera that reads its calibration when it opens (an OAK): `run`
+    hands that focal to the reconstructor before the first frame."""
+    import abot_devices
+    from abot_devices.opencv_source import FolderSource
+    from abot_sim import SimCamera
+
+    cam = SimCamera("room", "handheld", n_frames=4, width=160, height=120, seed=4, fps=15.0)
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for i, f in enumerate(cam):
+        cv2.imwrite(str(folder / f"{i:03d}.png"), cv2.cvtColor(f.image, cv2.COLOR_RGB2BGR))
+
+    class OpensWithItsFocal(FolderSource):
+        focal_px = None
+
+        def open(self):
+            self.focal_px = 123.0
+            return self
+
+    monkeypatch.setattr(abot_devices, "open_source", lambda spec, **kw: OpensWithItsFocal(spec))
+    out = tmp_path / "out"
+    assert main(["run", str(folder), "--model", str(tiny_package), "--out", str(out), "--pose-only"]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["focal_from"] == "camera" and s["focal_px"] == 123.0
