@@ -224,3 +224,21 @@ def test_run_takes_a_focal_the_camera_gives_only_once_it_is_open(tiny_package, t
     assert main(["run", str(folder), "--model", str(tiny_package), "--out", str(out), "--pose-only"]) == 0
     s = json.loads((out / "summary.json").read_text())
     assert s["focal_from"] == "camera" and s["focal_px"] == 123.0
+
+
+def test_a_euroc_folder_read_as_plain_images_with_its_sensor_yaml_equals_the_layout(shared_dir):
+    """EuRoC's own sensor.yaml through `--calib` on the bare image folder: the
+    same undistorted frames and focal as the EuRoC layout gives."""
+    from abot_devices.datasets import EuRoC
+    from abot_devices.opencv_source import FolderSource
+
+    root = shared_dir / "data" / "real" / "euroc_v101"
+    if not root.is_dir():
+        pytest.skip(f"{root} absent (the real EuRoC excerpt lives in ../shared)")
+    layout = EuRoC(root).select(0, 3)
+    calib = load_calibration(root / "mav0" / "cam0" / "sensor.yaml")
+    assert calib.size == (752, 480) and calib.distorted and not calib.fisheye
+    src = Calibrated(FolderSource(root / "mav0" / "cam0" / "data"), calib)
+    assert src.focal_px == pytest.approx(layout.focal_px, rel=1e-12)
+    for f, (i, want) in zip(src, enumerate(layout), strict=False):
+        np.testing.assert_array_equal(f.image, want.image, err_msg=f"frame {i}")
