@@ -597,7 +597,7 @@ def test_roll_augmentation_turns_images_depth_and_poses_alike():
     plain = np.mean([_warp_error(clip, i, j) for i, j in pairs])
     good = np.mean([_warp_error(turned, i, j) for i, j in pairs])
     wrong = np.mean([_warp_error({**turned, "T_world_cam": clip["T_world_cam"]}, i, j) for i, j in pairs])
-    assert good < 1.2 * plain and wrong > 1.6 * good, (plain, good, wrong)  # measured 0.0174, 0.0135, 0.026
+    assert good < 1.2 * plain and wrong > 1.6 * good, (plain, good, wrong)  # measured 0.0175, 0.0136, 0.0367
     zoom = float(turned["K"][0, 0, 0, 0] / clip["K"][0, 0, 0, 0])
     assert 1.0 < zoom < 1.5 and torch.allclose(turned["K"][0, :, 0, 2], clip["K"][0, :, 0, 2])
     rolls = []
