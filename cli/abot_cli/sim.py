@@ -26,13 +26,18 @@ def cmd_sim(args) -> int:
 
 
 def cmd_record(args) -> int:
-    """Raw frames and their timestamps into a folder the folder source replays."""
+    """Raw frames and their timestamps into a folder the folder source
+    replays; where the source knows its camera (a calibration, a bag's
+    CameraInfo, an OAK, a dataset, the simulator), its pinhole beside them
+    (``camera_info.yaml``: the frames are written undistorted)."""
     import cv2
     from abot_devices import open_source
+    from abot_devices.calibration import write_camera_info
+    from abot_devices.opencv_source import CAMERA_INFO
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    src = open_source(args.source)
+    src = open_source(args.source, calibration=args.calib)
     if hasattr(src, "n_frames") and args.max_frames:
         src.n_frames = min(src.n_frames, args.max_frames)
     n, status = 0, "completed"
@@ -46,6 +51,10 @@ def cmd_record(args) -> int:
                     if args.max_frames is not None and n >= args.max_frames:
                         break
                     name = f"{frame.index:06d}.png"
+                    K = getattr(src, "intrinsics", None) if n == 0 else None
+                    if K is not None:
+                        h, w = frame.image.shape[:2]
+                        write_camera_info(out / CAMERA_INFO, K, (w, h), name=str(args.source))
                     cv2.imwrite(str(out / name), cv2.cvtColor(frame.image, cv2.COLOR_RGB2BGR))
                     ts.write(f"{name} {frame.t_ns}\n")
                     n += 1
@@ -67,4 +76,10 @@ def add_commands(sub) -> None:
     rc.add_argument("source")
     rc.add_argument("--out", required=True)
     rc.add_argument("--max-frames", type=int, default=None)
+    rc.add_argument(
+        "--calib",
+        default=None,
+        metavar="FILE[#camN]",
+        help="the camera's calibration (as run --calib): the frames are recorded undistorted, its pinhole beside them",
+    )
     rc.set_defaults(fn=cmd_record)

@@ -171,14 +171,19 @@ class BagSource(FrameSource):
             self.stats["undistorted_K"] = self._undistorter.K.tolist()
 
     @property
-    def focal_px(self) -> float | None:
-        """fx of the frames as they come out (None: no CameraInfo, no calibration)."""
+    def intrinsics(self) -> np.ndarray | None:
+        """K of the frames as they come out (None: no CameraInfo, no calibration)."""
         if self._undistorter is not None:
-            return self._undistorter.focal_px
+            return self._undistorter.K.copy()
         if self.calibration is None:
             return None
-        w, h = self._first_size()
-        return float(self.calibration.at(w, h)[0, 0])
+        return self.calibration.at(*self._first_size())
+
+    @property
+    def focal_px(self) -> float | None:
+        """fx of the frames as they come out (None: no CameraInfo, no calibration)."""
+        K = self.intrinsics
+        return None if K is None else float(K[0, 0])
 
     def _calibration(self, ci: dict | None) -> Calibration | None:
         if ci is None:

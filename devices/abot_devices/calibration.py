@@ -153,6 +153,25 @@ class Undistorter:
         return cv2.remap(img, *maps, interpolation)
 
 
+def write_camera_info(path: str | Path, K: np.ndarray, size: tuple[int, int], name: str = "camera") -> None:
+    """A pinhole without distortion (frames already undistorted) as a ROS
+    camera_info YAML that ``load_calibration`` (and ROS) read back."""
+    K = np.asarray(K, np.float64)
+    P = np.hstack([K, np.zeros((3, 1))])
+
+    def row(a):
+        return "[" + ", ".join(repr(float(v)) for v in np.ravel(a)) + "]"
+
+    Path(path).write_text(
+        f"image_width: {int(size[0])}\nimage_height: {int(size[1])}\ncamera_name: {name}\n"
+        f"camera_matrix:\n  rows: 3\n  cols: 3\n  data: {row(K)}\n"
+        "distortion_model: plumb_bob\n"
+        "distortion_coefficients:\n  rows: 1\n  cols: 5\n  data: [0.0, 0.0, 0.0, 0.0, 0.0]\n"
+        f"rectification_matrix:\n  rows: 3\n  cols: 3\n  data: {row(np.eye(3))}\n"
+        f"projection_matrix:\n  rows: 3\n  cols: 4\n  data: {row(P)}\n"
+    )
+
+
 def _kalibr_indent(text: str) -> str:
     """Block sequences written at their key's own indentation (as Kalibr and
     PyYAML write them) indented one step, for OpenCV's YAML parser."""
@@ -294,6 +313,10 @@ class Calibrated(FrameSource):
     @property
     def focal_px(self) -> float:
         return self.undistort.focal_px
+
+    @property
+    def intrinsics(self) -> np.ndarray:
+        return self.undistort.K.copy()
 
     def open(self) -> Calibrated:
         self.source.open()

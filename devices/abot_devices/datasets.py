@@ -180,6 +180,10 @@ class PosedLayout(FrameSource):
         f = float(self.K_px[0, 0])
         return f if f > 1.0 else None
 
+    @property
+    def intrinsics(self) -> np.ndarray | None:
+        return self.K_px.copy() if self.focal_px else None
+
     def gt(self, i: int) -> dict | None:
         """Ground truth of frame ``i``: ``T_world_cam``, ``K``, ``t`` (None without a pose)."""
         if self.poses is None or not np.isfinite(self.poses[i]).all():

@@ -119,11 +119,16 @@ class OakSource(FrameSource):
             self._undistorter = Undistorter(calib)
 
     @property
-    def focal_px(self) -> float | None:
-        """fx of the frames as they come out (a camera: known once it is open)."""
+    def intrinsics(self) -> np.ndarray | None:
+        """K of the frames as they come out (a camera: known once it is open)."""
         if self._undistorter is not None:
-            return self._undistorter.focal_px
-        return None if self.calibration is None else float(self.calibration.K[0, 0])
+            return self._undistorter.K.copy()
+        return None if self.calibration is None else self.calibration.K.copy()
+
+    @property
+    def focal_px(self) -> float | None:
+        K = self.intrinsics
+        return None if K is None else float(K[0, 0])
 
     def open(self) -> OakSource:
         dai = _dai()

@@ -11,7 +11,7 @@ import cv2
 from abot_edge.errors import SourceError
 from abot_edge.source import Frame, FrameSource
 
-from .calibration import Calibrated, Calibration, load_calibration
+from .calibration import Calibrated, Calibration, Undistorter, load_calibration
 from .datasets import imread_rgb
 
 log = logging.getLogger(__name__)
@@ -22,12 +22,18 @@ def natural_key(name: str):
     return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
 
 
+CAMERA_INFO = "camera_info.yaml"  # beside a folder's images: their camera (abot-edge record writes it)
+
+
 class FolderSource(FrameSource):
     """Images of a folder in natural order. Timestamps come from
     ``timestamps.txt`` (``name t_ns`` per line, written by ``abot-edge record``)
-    when present, otherwise frame index / ``fps``."""
+    when present, otherwise frame index / ``fps``. A ``camera_info.yaml``
+    beside them (any ``load_calibration`` file; ``record`` writes one where
+    the source knows its camera), or ``calibration`` given, is their camera:
+    the frames are undistorted with it and ``focal_px`` is its pinhole's."""
 
-    def __init__(self, folder: str | Path, fps: float = 30.0):
+    def __init__(self, folder: str | Path, fps: float = 30.0, calibration: Calibration | None = None):
         self.folder = Path(folder)
         if not self.folder.is_dir():
             raise SourceError(f"{str(self.folder)!r} is not a folder of images")
@@ -45,6 +51,19 @@ class FolderSource(FrameSource):
                 if len(parts) == 2 and not ln.startswith("#"):
                     self.t_ns[parts[0]] = int(parts[1])
         self.stats = {"frames": 0, "unreadable": 0}
+        if calibration is None and (self.folder / CAMERA_INFO).is_file():
+            calibration = load_calibration(self.folder / CAMERA_INFO)
+        self.undistort = None if calibration is None else Undistorter(calibration)
+        if calibration is not None:
+            self.stats["calibration"] = calibration.to_dict()
+
+    @property
+    def intrinsics(self):
+        return None if self.undistort is None else self.undistort.K.copy()
+
+    @property
+    def focal_px(self) -> float | None:
+        return None if self.undistort is None else self.undistort.focal_px
 
     def __iter__(self):
         for i, p in enumerate(self.files):
@@ -53,6 +72,8 @@ class FolderSource(FrameSource):
                 self.stats["unreadable"] += 1
                 log.warning("unreadable image %s skipped", p)
                 continue
+            if self.undistort is not None:
+                img = self.undistort(img)
             self.stats["frames"] += 1
             yield Frame(img, self.t_ns.get(p.name, int(round(i * 1e9 / self.fps))), i)
 
@@ -155,7 +176,7 @@ def _takes_calibration() -> tuple[type, ...]:
     from .bag import BagSource
     from .oak import OakSource
 
-    return BagSource, OakSource
+    return BagSource, OakSource, FolderSource
 
 
 def _open(spec: str, layout: str | None, topic: str | None, calibration: Calibration | None) -> FrameSource:
@@ -190,7 +211,7 @@ def _open(spec: str, layout: str | None, topic: str | None, calibration: Calibra
         return open_layout(spec, layout)
     p = Path(spec)
     if p.is_dir():
-        return FolderSource(p)
+        return FolderSource(p, calibration=calibration)
     if p.is_file():
         return OpenCVSource(str(p), live=False)
     raise SourceError(f"source {spec!r}: no such file or folder (or use webcam:N / rtsp://...)")

@@ -17,10 +17,12 @@ class Frame:
 class FrameSource:
     """Base class: ``with source: for frame in source: ...``. ``focal_px``:
     the frames' focal length in pixels where the source knows its camera
-    (a dataset's intrinsics, the simulator's camera), else None."""
+    (a dataset's intrinsics, a calibration, the simulator's camera), else
+    None; ``intrinsics``: the frames' pinhole ``K`` ``[3, 3]`` there."""
 
     stats: dict
     focal_px: float | None = None
+    intrinsics: np.ndarray | None = None
 
     def open(self) -> FrameSource:
         return self

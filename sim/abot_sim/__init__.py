@@ -655,6 +655,10 @@ class SimCamera(FrameSource):
         """The simulated camera's focal length (pixels at ``width x height``)."""
         return float(self.K[0, 0])
 
+    @property
+    def intrinsics(self) -> np.ndarray:
+        return self.K.copy()
+
     def frame_with_gt(self, i: int) -> dict:
         img, depth = self.render(self.poses[i])
         return {"image": img, "depth": depth, **self.gt(i)}

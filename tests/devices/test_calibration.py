@@ -174,7 +174,7 @@ def test_calibrated_sources_and_run_take_the_cameras_focal(tiny_package, tmp_pat
         .replace("-0.28340811, 0.07395907, 0.00019359, 1.76187114e-05", "-0.05, 0.01, 0.0, 0.0")
     )
     src = open_source(str(folder), calibration=str(calib))
-    assert isinstance(src, Calibrated) and src.focal_px == pytest.approx(src.undistort.K[0, 0])
+    assert src.focal_px == pytest.approx(src.undistort.K[0, 0]) and src.undistort.calib.distorted
     with src:
         frames = list(src)
     assert len(frames) == 6 and frames[0].image.shape == (120, 160, 3)
@@ -194,9 +194,10 @@ def test_calibrated_sources_and_run_take_the_cameras_focal(tiny_package, tmp_pat
     argv = ["run", str(und), "--model", str(tiny_package), "--out", str(out2), "--pose-only"]
     assert main([*argv, "--focal", repr(src.focal_px)]) == 0
     assert (out / "trajectory_tum.txt").read_text() == (out2 / "trajectory_tum.txt").read_text()
-    for spec in ("sim:room:handheld?frames=3",):
-        with pytest.raises(SourceError, match="carries its own intrinsics"):
-            open_source(spec, calibration=str(calib))
+    with pytest.raises(SourceError, match="carries its own intrinsics"):
+        open_source("sim:room:handheld?frames=3", calibration=str(calib))
+    with pytest.raises(SourceError, match="carries its own intrinsics"):
+        Calibrated(open_source(str(folder), calibration=str(calib)), load_calibration(calib))
 
 
 def test_run_takes_a_focal_the_camera_gives_only_once_it_is_open(tiny_package, tmp_path, monkeypatch):

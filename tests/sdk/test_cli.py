@@ -239,6 +239,35 @@ def test_record_then_replay_keeps_timestamps(tmp_path):
     frames = list(FolderSource(rec))
     assert len(frames) == 6
     assert [f.t_ns for f in frames] == [int(round(i / 15 * 1e9)) for i in range(6)]
+    # the simulator knows its camera: its pinhole beside the frames, which the folder takes as its own
+    from abot_sim import parse_sim_spec
+
+    want = parse_sim_spec("sim:field").intrinsics
+    src = FolderSource(rec)
+    assert (rec / "camera_info.yaml").is_file() and src.focal_px == pytest.approx(want[0, 0])
+    np.testing.assert_allclose(src.intrinsics, want)
+    # a calibrated camera recorded: the frames undistorted, the pinhole (no distortion) beside them
+    plain = tmp_path / "plain"
+    plain.mkdir()
+    for f in frames[:3]:
+        cv2.imwrite(str(plain / f"{f.index:03d}.png"), cv2.cvtColor(f.image, cv2.COLOR_RGB2BGR))
+    h, w = frames[0].image.shape[:2]
+    calib = tmp_path / "cam.yaml"
+    calib.write_text(
+        f"image_width: {w}\nimage_height: {h}\ncamera_matrix:\n  rows: 3\n  cols: 3\n"
+        f"  data: [{w * 0.8}, 0.0, {w / 2}, 0.0, {w * 0.8}, {h / 2}, 0.0, 0.0, 1.0]\n"
+        "distortion_model: plumb_bob\ndistortion_coefficients:\n  rows: 1\n  cols: 5\n"
+        "  data: [-0.1, 0.01, 0.0, 0.0, 0.0]\n"
+    )
+    rec2 = tmp_path / "rec2"
+    assert main(["record", str(plain), "--calib", str(calib), "--out", str(rec2)]) == 0
+    from abot_devices.calibration import load_calibration
+
+    live = FolderSource(plain, calibration=load_calibration(calib))
+    again = FolderSource(rec2)
+    assert again.focal_px == pytest.approx(live.focal_px) and again.undistort.calib.distorted is False
+    for a, b in zip(again, live, strict=True):
+        np.testing.assert_array_equal(a.image, b.image)
 
 
 def test_eval_cli_on_shared_trajectories(shared_dir, tmp_path, capsys):
