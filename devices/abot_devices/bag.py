@@ -179,12 +179,6 @@ class BagSource(FrameSource):
             return None
         return self.calibration.at(*self._first_size())
 
-    @property
-    def focal_px(self) -> float | None:
-        """fx of the frames as they come out (None: no CameraInfo, no calibration)."""
-        K = self.intrinsics
-        return None if K is None else float(K[0, 0])
-
     def _calibration(self, ci: dict | None) -> Calibration | None:
         if ci is None:
             return None
@@ -197,10 +191,14 @@ class BagSource(FrameSource):
             return None
 
     def _first_size(self) -> tuple[int, int]:
-        """(w, h) of the topic's first frame that decodes."""
-        for img, _, _ in self._images():
-            return img.shape[1], img.shape[0]
-        raise SourceError(f"{str(self.path)!r}: no frame of {self.topic} decodes")
+        """(w, h) of the topic's first frame that decodes (read once)."""
+        if getattr(self, "_size", None) is None:
+            for img, _, _ in self._images():
+                self._size = img.shape[1], img.shape[0]
+                break
+            else:
+                raise SourceError(f"{str(self.path)!r}: no frame of {self.topic} decodes")
+        return self._size
 
     def _images(self, stats: dict | None = None):
         """(RGB frame, t_ns, message index) of the topic's messages; one that

@@ -221,15 +221,13 @@ def _first(node, *keys):
     return None
 
 
-def load_calibration(spec: str | Path) -> Calibration:
-    """A calibration file (``FILE`` or ``FILE#camN`` for one camera of a
-    Kalibr camchain) -> ``Calibration``; a clear ``SourceError`` for a file
-    that is missing, does not parse or lacks the intrinsics."""
-    spec = str(spec)
-    path, _, cam = spec.partition("#") if "#" in spec and not Path(spec).exists() else (spec, "", "")
+def read_storage(path: str | Path) -> cv2.FileStorage:
+    """A YAML / XML / JSON file opened with OpenCV's ``FileStorage`` (Kalibr's
+    block sequences indented first); a clear ``SourceError`` for a file that
+    is missing or does not parse."""
     p = Path(path)
     if not p.is_file():
-        raise SourceError(f"calibration file {path!r} does not exist")
+        raise SourceError(f"calibration file {str(path)!r} does not exist")
     text = p.read_text(errors="replace")
     if p.suffix.lower() in (".yaml", ".yml") or not text.lstrip().startswith(("<", "{")):
         text = _kalibr_indent(text)
@@ -238,9 +236,24 @@ def load_calibration(spec: str | Path) -> Calibration:
         ok = fs.isOpened()
     except (cv2.error, SystemError) as e:
         msg = str(getattr(e, "__cause__", None) or e).strip().splitlines()[-1][:160]
-        raise SourceError(f"calibration file {path!r} does not parse ({msg})") from None
+        raise SourceError(f"calibration file {str(path)!r} does not parse ({msg})") from None
     if not ok:
-        raise SourceError(f"calibration file {path!r} does not parse (YAML, XML or JSON expected)")
+        raise SourceError(f"calibration file {str(path)!r} does not parse (YAML, XML or JSON expected)")
+    return fs
+
+
+def storage_numbers(fs: cv2.FileStorage, key: str) -> np.ndarray | None:
+    """The numbers under a top-level ``key`` (a sequence, ``{data: [...]}``, an opencv-matrix), or None."""
+    return _numbers(_first(fs.root(), key))
+
+
+def load_calibration(spec: str | Path) -> Calibration:
+    """A calibration file (``FILE`` or ``FILE#camN`` for one camera of a
+    Kalibr camchain) -> ``Calibration``; a clear ``SourceError`` for a file
+    that is missing, does not parse or lacks the intrinsics."""
+    spec = str(spec)
+    path, _, cam = spec.partition("#") if "#" in spec and not Path(spec).exists() else (spec, "", "")
+    fs = read_storage(path)
     root = fs.root()
     if cam:
         node = root.getNode(cam)
@@ -309,10 +322,6 @@ class Calibrated(FrameSource):
         self.live = getattr(source, "live", False)
         self.stats = getattr(source, "stats", {})
         self.stats["calibration"] = {**calib.to_dict(), "K_pinhole": self.undistort.K.tolist()}
-
-    @property
-    def focal_px(self) -> float:
-        return self.undistort.focal_px
 
     @property
     def intrinsics(self) -> np.ndarray:

@@ -24,7 +24,7 @@ from abot_edge.errors import SourceError
 from abot_edge.se3 import make_T, quat_xyzw_to_rot
 from abot_edge.source import Frame, FrameSource
 
-from .calibration import Calibration, Undistorter
+from .calibration import Calibration, Undistorter, load_calibration, read_storage, storage_numbers
 
 log = logging.getLogger(__name__)
 LAYOUTS = ("sevenscenes", "tartanair", "euroc", "kitti", "tum")
@@ -175,14 +175,9 @@ class PosedLayout(FrameSource):
         return d
 
     @property
-    def focal_px(self) -> float | None:
-        """fx of the frames as they come out (after any undistortion)."""
-        f = float(self.K_px[0, 0])
-        return f if f > 1.0 else None
-
-    @property
     def intrinsics(self) -> np.ndarray | None:
-        return self.K_px.copy() if self.focal_px else None
+        """K of the frames as they come out (after any undistortion)."""
+        return self.K_px.copy() if self.K_px[0, 0] > 1.0 else None
 
     def gt(self, i: int) -> dict | None:
         """Ground truth of frame ``i``: ``T_world_cam``, ``K``, ``t`` (None without a pose)."""
@@ -287,24 +282,6 @@ def ned_to_cv(T_world_body_ned: np.ndarray) -> np.ndarray:
     return NED_TO_CV @ T_world_body_ned @ NED_TO_CV.T
 
 
-def _euroc_yaml(path: Path) -> dict:
-    """The fields of an EuRoC ``sensor.yaml`` that a camera needs (a plain reader: the files are not strict YAML)."""
-    if not path.is_file():
-        raise SourceError(f"{str(path)!r} is missing (EuRoC layout: mav0/cam0/sensor.yaml)")
-    text = path.read_text()
-
-    def arr(key):
-        m = re.search(rf"{key}:\s*(?:\n\s*cols:.*\n\s*rows:.*\n\s*data:)?\s*\[([^\]]*)\]", text)
-        return None if m is None else np.array([float(v) for v in re.split(r"[,\s]+", m.group(1).strip()) if v])
-
-    out = {"intrinsics": arr("intrinsics"), "distortion": arr("distortion_coefficients"), "T_BS": arr("T_BS")}
-    m = re.search(r"rate_hz:\s*([0-9.]+)", text)
-    out["rate_hz"] = float(m.group(1)) if m else 20.0
-    if out["intrinsics"] is None or len(out["intrinsics"]) != 4:
-        raise SourceError(f"{str(path)!r}: no 'intrinsics: [fu, fv, cu, cv]'")
-    return out
-
-
 class EuRoC(PosedLayout):
     """EuRoC ASL: ``mav0/cam0/data.csv`` + ``data/``, ``sensor.yaml`` (pinhole, radial-tangential, ``T_BS``);
     ground truth from ``mav0/state_groundtruth_estimate0/data.csv`` (body, composed with ``T_BS``) or a TUM
@@ -329,15 +306,19 @@ class EuRoC(PosedLayout):
             raise SourceError(f"{str(csv)!r} lists no images")
         self.t_ns = np.array([r[0] for r in rows], np.int64)
         self.images = [r[1] for r in rows]
-        y = _euroc_yaml(cdir / "sensor.yaml")
-        self.rate_hz = y["rate_hz"]
-        self.K_px = _K(*y["intrinsics"])
+        sensor = cdir / "sensor.yaml"  # pinhole, radial-tangential (calibration.load_calibration reads it)
+        if not sensor.is_file():
+            raise SourceError(f"{str(sensor)!r} is missing (EuRoC layout: mav0/cam0/sensor.yaml)")
+        calib, fs = load_calibration(sensor), read_storage(sensor)
+        rate = storage_numbers(fs, "rate_hz")
+        self.rate_hz = float(rate[0]) if rate is not None and rate.size == 1 else 20.0
         first = imread_rgb(self.images[0])
         if first is None:
             raise SourceError(f"{str(self.images[0])!r} is unreadable")
-        if y["distortion"] is not None:
-            self._set_undistort((first.shape[1], first.shape[0]), y["distortion"])
-        T_BS = y["T_BS"].reshape(4, 4) if y["T_BS"] is not None and len(y["T_BS"]) == 16 else np.eye(4)
+        self.K_px = calib.at(first.shape[1], first.shape[0])
+        self._set_undistort((first.shape[1], first.shape[0]), calib.D)
+        T_BS = storage_numbers(fs, "T_BS")
+        T_BS = T_BS.reshape(4, 4) if T_BS is not None and T_BS.size == 16 else np.eye(4)
         t = self.t_ns * 1e-9
         body = mav / "state_groundtruth_estimate0" / "data.csv"
         tum = sorted(self.root.glob("groundtruth*.txt"))

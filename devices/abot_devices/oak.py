@@ -125,11 +125,6 @@ class OakSource(FrameSource):
             return self._undistorter.K.copy()
         return None if self.calibration is None else self.calibration.K.copy()
 
-    @property
-    def focal_px(self) -> float | None:
-        K = self.intrinsics
-        return None if K is None else float(K[0, 0])
-
     def open(self) -> OakSource:
         dai = _dai()
         if self.feed is not None:

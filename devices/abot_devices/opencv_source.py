@@ -61,10 +61,6 @@ class FolderSource(FrameSource):
     def intrinsics(self):
         return None if self.undistort is None else self.undistort.K.copy()
 
-    @property
-    def focal_px(self) -> float | None:
-        return None if self.undistort is None else self.undistort.focal_px
-
     def __iter__(self):
         for i, p in enumerate(self.files):
             img = imread_rgb(p)

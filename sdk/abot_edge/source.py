@@ -21,8 +21,12 @@ class FrameSource:
     None; ``intrinsics``: the frames' pinhole ``K`` ``[3, 3]`` there."""
 
     stats: dict
-    focal_px: float | None = None
     intrinsics: np.ndarray | None = None
+
+    @property
+    def focal_px(self) -> float | None:
+        K = self.intrinsics
+        return None if K is None else float(K[0, 0])
 
     def open(self) -> FrameSource:
         return self

@@ -651,12 +651,8 @@ class SimCamera(FrameSource):
         return {"T_world_cam": self.poses[i].copy(), "K": self.K.copy(), "t": float(self.times[i])}
 
     @property
-    def focal_px(self) -> float:
-        """The simulated camera's focal length (pixels at ``width x height``)."""
-        return float(self.K[0, 0])
-
-    @property
     def intrinsics(self) -> np.ndarray:
+        """The simulated camera's K (pixels at ``width x height``); ``focal_px`` its fx."""
         return self.K.copy()
 
     def frame_with_gt(self, i: int) -> dict:
