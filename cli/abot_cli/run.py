@@ -259,6 +259,8 @@ def run_stream(
             "track_fallbacks": rec.stats["track_fallbacks"],
             "track_steps_shrunk": rec.stats["track_steps_shrunk"],  # the parallax check: a still camera
             "track_anchored": rec.stats["track_anchored"],  # solved from the tracks' PnP: a wide baseline
+            # the tracks' tests started from the previous step's direction, not the model's
+            "track_direction_from_previous": rec.stats["track_direction_from_previous"],
             "track_direction_from_tracks": rec.stats["track_direction_from_tracks"],  # the model's direction replaced
             "track_window_depth": rec.stats["track_window_depth"],  # lifted on depth triangulated over the window
             "window_scale_s": rec.track_cfg.window_scale_tau_s if rec.track_cfg is not None else None,
@@ -575,9 +577,10 @@ def add_commands(sub) -> None:
         "--track-direction",
         default="tracks",
         choices=DIRECTIONS,
-        help="the direction the track correction holds each step to: the tracks' where their parallax measures "
-        "one that fits them clearly better than the model's (default: better on real wide-baseline footage, the "
-        "same on consecutive frames) or always the model's own (docs/evaluation.md)",
+        help="the direction the track correction holds each step to: the previous step's where it fits the "
+        "tracks better than the model's, and the tracks' own where their parallax measures one that fits them "
+        "clearly better (default: better on real footage and in the simulator) or always the model's own "
+        "(docs/evaluation.md)",
     )
     r.add_argument(
         "--track-window",

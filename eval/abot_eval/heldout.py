@@ -27,8 +27,15 @@ def check_focal_mode(focal: str) -> str:
 
 
 # the reconstructor's counts of what the track correction did, reported per sequence / recording: the frames
-# it fell back on, was anchored by PnP on, took the tracks' direction on, lifted on the window's depth
-TRACK_COUNTS = ("track_fallbacks", "track_anchored", "track_direction_from_tracks", "track_window_depth")
+# it fell back on, was anchored by PnP on, started from the previous step's direction on, took the tracks'
+# direction on, lifted on the window's depth
+TRACK_COUNTS = (
+    "track_fallbacks",
+    "track_anchored",
+    "track_direction_from_previous",
+    "track_direction_from_tracks",
+    "track_window_depth",
+)
 
 HELDOUT_SEED_BASE = 1_000_000
 TRAIN_SEEDS = (500_000, 1_000_000)  # the default's clips (models/MODEL_CARD.md)

@@ -305,10 +305,12 @@ class StreamingReconstructor:
             "track_fallbacks": 0,
             "track_steps_shrunk": 0,
             "track_anchored": 0,
+            "track_direction_from_previous": 0,
             "track_direction_from_tracks": 0,
             "track_window_depth": 0,
         }
         self._track_prev: tuple[np.ndarray, np.ndarray, float] | None = None  # gray, depth, focal of frame n-1
+        self._step_prev: np.ndarray | None = None  # the chain's last step (TrackConfig.direction_previous)
         self._gray_prev: np.ndarray | None = None  # the last admitted frame's track image
         # the window depth (TrackConfig.window_frames = K): the track images of
         # the last admitted frames (K + 2: one may be a frame read ahead and
@@ -361,6 +363,7 @@ class StreamingReconstructor:
         if self.step_filter is not None:
             self.step_filter.reset()
         self._track_prev = None
+        self._step_prev = None
         self._gray_prev = None
         self._gray_back.clear()
         self._pose_back.clear()
@@ -657,6 +660,7 @@ class StreamingReconstructor:
         if self.step_filter is not None and T_prev_cur is not None:
             T_prev_cur, step_raw = self._filter_step(T_prev_cur, track_info, timestamp)
         T_world_cam = self.chain.T_world_cur.copy() if T_prev_cur is None else self.chain.push(T_prev_cur)
+        self._step_prev = T_prev_cur
         if self._pose_back.maxlen:
             self._pose_back.append(T_world_cam.copy())
         res = FrameResult(
@@ -741,11 +745,17 @@ class StreamingReconstructor:
         if T_prev_cur is not None and self._track_prev is not None:
             g_prev, z_prev, f_prev = self._track_prev
             T_model = T_prev_cur
-            T_prev_cur, track_info = refine_step(g_prev, gray, z_prev, f_prev, T_model, self.track_cfg, tracks, window)
+            # the previous step's direction in this step's first camera
+            S = self._step_prev
+            d_prev = None if S is None else S[:3, :3].T @ S[:3, 3]
+            T_prev_cur, track_info = refine_step(
+                g_prev, gray, z_prev, f_prev, T_model, self.track_cfg, tracks, window, d_prev
+            )
             track_info.update(T_model=T_model, focal_px=f_prev)
             self.stats["track_fallbacks"] += int(track_info["used"] == 0)
             self.stats["track_steps_shrunk"] += int("length_scale" in track_info)
             self.stats["track_anchored"] += int(track_info["anchored"] > 0)
+            self.stats["track_direction_from_previous"] += int(track_info["direction_from_previous"])
             self.stats["track_direction_from_tracks"] += int(track_info["direction_from_tracks"])
             self.stats["track_window_depth"] += int(track_info["window_points"] > 0)
         lat["tracks"] = (time.perf_counter() - t0) * 1e3

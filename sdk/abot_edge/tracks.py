@@ -58,7 +58,11 @@ kept). Judged at the essential matrix's own rotation the model's direction
 lost to a yaw taken for a sideways step on the simulator's street drives;
 at the rotation that suits it best it does not, and the consecutive
 15-fps sequences, where the model's direction is right, never switch
-(docs/evaluation.md).
+(docs/evaluation.md). Where the essential matrix cannot say (too little
+parallax, too few inliers, a direction the model's fits as well), the
+previous step's direction is the better guess on real footage: it becomes
+the prior's where it fits the tracks better than the model's (each at the
+rotation that suits it best), and the tests above start from it.
 
 The window depth: the model's depth is a prior with the wrong shape on real
 footage (a tilt, a room's far wall), and with ``depth_rel`` 8 the solve
@@ -84,7 +88,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from .se3 import inv_T, so3_exp
+from .se3 import inv_T
 
 MODES = ("rotation", "direction", "full")
 DIRECTIONS = ("tracks", "model")
@@ -128,16 +132,23 @@ class TrackConfig:
 
     ``direction``: the direction the prior holds the translation to:
     ``"tracks"`` (the default; see the module docstring) the tracks'
-    essential matrix's where their parallax after its rotation is at least
-    ``direction_parallax_px`` (median) and its direction is more than
-    ``direction_min_deg`` from the model's and fits the tracks at least
-    twice as well (Sampson distance) as the model's at the rotation that
-    suits the model's best, and a homography explains fewer than
-    ``direction_homography_max`` as many tracks (not a plane), at the
-    model's step length, else the model's; ``"model"`` always the model's
-    own. Better on every real wide-baseline recording measured, the same on
-    consecutive frames and on the simulator's 15-fps sequences
-    (docs/evaluation.md).
+    essential matrix's where its RANSAC keeps at least
+    ``direction_min_inliers`` of the tracks, their parallax after its
+    rotation is at least ``direction_parallax_px`` (median), its direction
+    is more than ``direction_min_deg`` from the model's and fits the tracks
+    at least twice as well (Sampson distance) as the model's at the
+    rotation that suits the model's best (and, where
+    ``direction_homography_max`` > 0, a homography explains fewer than that
+    share of its inliers: off by default), at the model's step length,
+    else the model's; ``"model"`` always the model's own. With
+    ``direction_previous`` (on by default, ``"tracks"`` only), the
+    direction those tests start from is the previous step's instead of the
+    model's where it fits the tracks better at the rotation that suits it
+    best (``direction_fit_px2`` from the model's rotation): a camera's motion
+    changes little from one frame to the next, and on real footage the
+    model's direction is the weaker guess. Measured on the real recordings
+    (consecutive and wide-baseline) and the simulator's tables in
+    docs/evaluation.md.
 
     The window depth (see the module docstring): ``window_frames`` back
     (0: off), a corner's depth held where it triangulates to at most
@@ -185,7 +196,9 @@ class TrackConfig:
     direction: str = "tracks"
     direction_parallax_px: float = 1.5
     direction_min_deg: float = 30.0
-    direction_homography_max: float = 0.8
+    direction_min_inliers: float = 0.4
+    direction_previous: bool = True
+    direction_homography_max: float = 0.0
     max_scale: int = 1
     window_frames: int = WINDOW_FRAMES
     window_sigma_px: float = 0.5
@@ -212,6 +225,12 @@ class TrackConfig:
             raise ValueError(f"few_corners={self.few_corners!r} must be a whole number of corners (0: never)")
         if self.few_corners and not (0 < self.quality_few <= self.quality):
             raise ValueError(f"quality_few={self.quality_few!r} must be in (0, quality={self.quality}]")
+        if not (0 <= self.direction_min_inliers <= 1):
+            raise ValueError(
+                f"direction_min_inliers={self.direction_min_inliers!r} must be a share of the tracks in [0, 1]"
+            )
+        if not (0 <= self.direction_homography_max):
+            raise ValueError(f"direction_homography_max={self.direction_homography_max!r} must be >= 0 (0: off)")
 
     def scale_for(self, h: int, w: int, H: int, W: int) -> int:
         """The factor over the ``H x W`` model input the tracks of a ``h x w``
@@ -374,6 +393,25 @@ def _skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
+def _skew_many(v: np.ndarray) -> np.ndarray:
+    """``[B, 3]`` -> ``[B, 3, 3]`` cross-product matrices."""
+    S = np.zeros((len(v), 3, 3))
+    S[:, 0, 1], S[:, 0, 2], S[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
+    S[:, 1, 0], S[:, 2, 0], S[:, 2, 1] = v[:, 2], -v[:, 1], v[:, 0]
+    return S
+
+
+def _so3_exp_many(w: np.ndarray) -> np.ndarray:
+    """``se3.so3_exp`` of each row of ``w`` ``[B, 3]`` -> ``[B, 3, 3]``."""
+    th2 = np.sum(w * w, 1)
+    small = th2 < 1e-8
+    th = np.sqrt(np.where(small, 1.0, th2))
+    a = np.where(small, 1 - th2 / 6, np.sin(th) / th)
+    b = np.where(small, 0.5 - th2 / 24, (1 - np.cos(th)) / np.where(small, 1.0, th2))
+    Wx = _skew_many(w)
+    return np.eye(3) + a[:, None, None] * Wx + b[:, None, None] * (Wx @ Wx)
+
+
 def _sampson_px2(E: np.ndarray, x1: np.ndarray, x2: np.ndarray, f: float) -> float:
     """Median Sampson distance (px^2 at focal ``f``) of normalised homogeneous
     ``x1 -> x2`` under ``x2^T E x1 = 0``."""
@@ -400,33 +438,56 @@ def direction_fit_px2(
     distant points alike, so a small rotation error turns a right forward
     step into a bad fit."""
 
-    def med(r):
-        return float(np.median(r**2)) * f * f
-
-    def res(w, R0):
-        R = so3_exp(w) @ R0
-        return _sampson_signed(_skew(-R @ d) @ R, x1, x2)
-
     best = np.inf
-    eps = 1e-6
     for R0 in starts:
-        w = np.zeros(3)
-        r = res(w, R0)
-        best = min(best, med(r))
-        if best <= enough:
-            break
-        for it in range(8):
-            if it:
-                r = res(w, R0)
-            J = np.stack([(res(w + eps * e, R0) - r) / eps for e in np.eye(3)], 1)  # [N, 3]
-            dw = -np.linalg.lstsq(J, r, rcond=None)[0]
-            w = w + dw
-            if np.abs(dw).max() < 1e-6:  # 0.2 arc seconds
-                break
-        best = min(best, med(res(w, R0)))
+        best = min(best, float(_fit_directions(x1, x2, d[None], R0, f, enough)[0]))
         if best <= enough:
             break
     return best
+
+
+def _fit_directions(
+    x1: np.ndarray, x2: np.ndarray, D: np.ndarray, R0: np.ndarray, f: float, enough: float = 0.0
+) -> np.ndarray:
+    """``direction_fit_px2`` from one start ``R0`` for each unit direction in
+    ``D`` ``[k, 3]`` at once -> ``[k]`` (px^2): each direction's own
+    Gauss-Newton steps on the rotation (finite differences), the start's fit
+    included; every residual of one iteration in one batch."""
+    k, eps = len(D), 1e-6
+    probe = np.vstack([np.zeros(3), eps * np.eye(3)])  # [4, 3]: w and the three finite-difference steps
+
+    def res(W):
+        """Residuals ``[k, 4, N]`` at each direction's ``W [k, 3]`` and its steps."""
+        R = (_so3_exp_many((W[:, None] + probe).reshape(-1, 3)) @ R0).reshape(k, 4, 3, 3)
+        E = (_skew_many(-(R @ D[:, None, :, None])[..., 0].reshape(-1, 3)).reshape(k, 4, 3, 3)) @ R
+        Ex1, Etx2 = x1 @ E.transpose(0, 1, 3, 2), x2 @ E  # [k, 4, N, 3]
+        den = Ex1[..., 0] ** 2 + Ex1[..., 1] ** 2 + Etx2[..., 0] ** 2 + Etx2[..., 1] ** 2
+        return np.sum(x2 * Ex1, -1) / np.sqrt(np.maximum(den, 1e-18))
+
+    def med(r):  # [k, N] -> [k]
+        return np.median(r**2, axis=-1) * f * f
+
+    W = np.zeros((k, 3))
+    rb = res(W)
+    start = med(rb[:, 0])
+    active = start > enough  # a start already good enough ends that direction's search
+    for it in range(8):
+        if not active.any():
+            break
+        if it:
+            rb = res(W)
+        for i in np.flatnonzero(active):
+            r = rb[i, 0]
+            J = ((rb[i, 1:] - r) / eps).T  # [N, 3]
+            try:
+                dw = -np.linalg.solve(J.T @ J, J.T @ r)
+            except np.linalg.LinAlgError:  # no rotation moves the residuals (degenerate tracks)
+                active[i] = False
+                continue
+            W[i] = W[i] + dw
+            if np.abs(dw).max() < 1e-6:  # 0.2 arc seconds
+                active[i] = False
+    return np.minimum(start, med(res(W)[:, 0]))
 
 
 def rotation_parallax_px(a: np.ndarray, b: np.ndarray, K: np.ndarray, R: np.ndarray) -> float:
@@ -456,7 +517,7 @@ def _tracks_direction(
     except cv2.error:  # degenerate: no parallax, too few distinct tracks
         return None
     inl = m.ravel() > 0
-    if n < 0.6 * len(a):
+    if n < cfg.direction_min_inliers * len(a):
         return None
     if rotation_parallax_px(a[inl], b[inl], K, R) < cfg.direction_parallax_px:
         return None
@@ -474,16 +535,36 @@ def _tracks_direction(
     # simulator's street drives at 4 and 15 fps)
     if direction_fit_px2(x1, x2, d_model, [R] if R_model is None else [R, R_model], f, 4.0 * fit_e) <= 4.0 * fit_e:
         return None
-    # a homography that explains nearly as many tracks (a plane: the ground, a
-    # wall) leaves the essential matrix's translation ambiguous
-    _, mh = cv2.findHomography(a, b, cv2.RANSAC, 1.0)
-    if mh is not None and mh.sum() >= cfg.direction_homography_max * n:
-        return None
+    if cfg.direction_homography_max > 0:
+        # a homography that explains nearly as many tracks (a plane: the
+        # ground, a wall) can leave the essential matrix's translation
+        # ambiguous; off by default: on real walls and desks the directions
+        # it refused were right (docs/evaluation.md)
+        _, mh = cv2.findHomography(a, b, cv2.RANSAC, 1.0)
+        if mh is not None and mh.sum() >= cfg.direction_homography_max * n:
+            return None
     return d
+
+
+def _previous_fits_better(
+    a: np.ndarray, b: np.ndarray, K: np.ndarray, d_model: np.ndarray, d_prev: np.ndarray, T_model: np.ndarray
+) -> bool:
+    """Whether the previous step's direction ``d_prev`` explains the tracks
+    ``a -> b`` better than the model's ``d_model`` (both unit, previous
+    camera), each at the rotation that suits it best from the model's
+    (``direction_fit_px2``)."""
+    n = float(np.linalg.norm(d_prev))
+    if not (np.isfinite(n) and n > 1e-12) or len(a) < 15:
+        return False
+    Ki = np.linalg.inv(K)
+    x1, x2 = np.c_[a, np.ones(len(a))] @ Ki.T, np.c_[b, np.ones(len(b))] @ Ki.T
+    fit_prev, fit_model = _fit_directions(x1, x2, np.stack([d_prev / n, d_model]), T_model[:3, :3].T, K[0, 0])
+    return bool(fit_prev < fit_model)
 
 
 def _model_kept(info: dict) -> dict:
     """``info`` of a solve that gave up: the model's pose comes back as it was."""
+    info["direction_from_previous"] = False
     info["direction_from_tracks"] = False
     info["anchored"] = 0
     info["window_points"] = 0
@@ -519,22 +600,27 @@ def refine_step(
     cfg: TrackConfig,
     tracks: tuple[np.ndarray, np.ndarray] | None = None,
     window: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    d_prev: np.ndarray | None = None,
 ) -> tuple[np.ndarray, dict]:
     """The model's ``T_prev_cur`` ``[4, 4]`` refined by tracks (see the module
     docstring). ``depth_prev`` ``[H, W]``: the previous frame's depth (model
     units); ``focal_px``: the pinhole focal at this resolution, principal
     point at the image centre; ``tracks``: ``klt_tracks(gray_prev, gray_cur,
     cfg)`` when already computed (the reconstructor tracks while the graphs
-    run). Returns the refined pose and ``{tracks, used, rot_change_deg,
-    anchored, direction_from_tracks}`` (``anchored``: the PnP anchor's
-    inliers, 0 where the solve started at the model's pose;
-    ``direction_from_tracks``: the prior held the tracks' direction); with
-    fewer than ``min_tracks`` usable tracks the model's pose comes back
-    unchanged (``used`` 0)."""
+    run); ``d_prev``: the previous step's direction (unit, in this step's
+    first camera: ``TrackConfig.direction_previous``), None where there is
+    none. Returns the refined pose and ``{tracks, used, rot_change_deg,
+    anchored, direction_from_previous, direction_from_tracks}``
+    (``anchored``: the PnP anchor's inliers, 0 where the solve started at the
+    model's pose; ``direction_from_previous``: the tests of the tracks'
+    direction started from the previous step's; ``direction_from_tracks``:
+    the prior held the tracks' direction); with fewer than ``min_tracks``
+    usable tracks the model's pose comes back unchanged (``used`` 0)."""
     import cv2
 
     H, W = depth_prev.shape
-    info = {"tracks": 0, "used": 0, "rot_change_deg": 0.0, "anchored": 0, "direction_from_tracks": False}
+    info = {"tracks": 0, "used": 0, "rot_change_deg": 0.0, "anchored": 0}
+    info.update(direction_from_previous=False, direction_from_tracks=False)
     info["window_points"] = 0
     if not (np.isfinite(focal_px) and focal_px > 0):
         return T_prev_cur, info
@@ -547,11 +633,19 @@ def refine_step(
     T_model = T_prev_cur
     length = np.linalg.norm(T_prev_cur[:3, 3])
     if cfg.direction == "tracks" and length > 1e-12:
-        d = _tracks_direction(a, b, K, T_prev_cur[:3, 3] / length, cfg, T_prev_cur[:3, :3].T)
-        if d is not None:
+        d_start = T_prev_cur[:3, 3] / length
+        if (
+            cfg.direction_previous
+            and d_prev is not None
+            and _previous_fits_better(a, b, K, d_start, d_prev, T_prev_cur)
+        ):
+            d_start = d_prev / np.linalg.norm(d_prev)
+            info["direction_from_previous"] = True
+        d = _tracks_direction(a, b, K, d_start, cfg, T_prev_cur[:3, :3].T)
+        if d is not None or info["direction_from_previous"]:
             T_prev_cur = T_prev_cur.copy()
-            T_prev_cur[:3, 3] = d * length
-            info["direction_from_tracks"] = True
+            T_prev_cur[:3, 3] = (d_start if d is None else d) * length
+            info["direction_from_tracks"] = d is not None
     z = cv2.remap(
         np.ascontiguousarray(depth_prev, np.float32),
         a[:, :1].astype(np.float32),

@@ -19,6 +19,11 @@ def rot_deg(R):
     return float(np.degrees(np.linalg.norm(so3_log(R))))
 
 
+def _direction_of(step):
+    """A chain step's direction in the step's end camera (``refine_step``'s ``d_prev`` for the next step)."""
+    return None if step is None else step[:3, :3].T @ step[:3, 3]
+
+
 def _pair(scene, traj, seed):
     cam = SimCamera(scene, traj, n_frames=6, width=224, height=126, seed=seed)
     a, b = cam.frame_with_gt(2), cam.frame_with_gt(3)
@@ -141,13 +146,95 @@ def test_the_tracks_direction_replaces_a_model_direction_they_contradict():
     assert _tracks_direction(a, b, K, np.array([0.0, 0.0, 1.0]), cfg) is None
 
 
+def test_the_tracks_direction_in_front_of_a_wall_and_among_mistracks():
+    """Ten sideways steps in front of a wall (80% of the corners on one
+    plane 2.5 m ahead, the rest on the floor): a homography explains over
+    80% of the tracks every time, and the plane check at 0.8 refuses all
+    ten; with it off (the default) the essential matrix's direction replaces
+    the model's forward one on 5 of them, each within 15 deg of the truth
+    (2-14 measured; where the forward direction fits as well at some
+    rotation, nothing switches). Half of the tracks mistracked (moved 5-20
+    px): the inliers' direction still comes back at ``direction_min_inliers``
+    0.4, not at 0.6."""
+    from abot_edge.tracks import _tracks_direction
+
+    K = np.array([[112.0, 0, 111.5], [0, 112.0, 62.5], [0, 0, 1]])
+    fwd = np.array([0.0, 0.0, 1.0])
+    angle = lambda u, v: np.degrees(np.arccos(np.clip(u @ v, -1, 1)))  # noqa: E731
+
+    def project(P):
+        return P[:, :2] / P[:, 2:] * 112.0 + K[:2, 2]
+
+    taken = 0
+    for seed in range(10):
+        rng = np.random.default_rng(seed)
+        uv = rng.uniform([5, 5], [219, 121], (240, 2))
+        wall = np.c_[(uv - K[:2, 2]) / 112.0 * 2.5, np.full(240, 2.5)]
+        floor = np.c_[rng.uniform(-1.5, 1.5, 60), np.full(60, 0.8), rng.uniform(1.2, 2.5, 60)]
+        X = np.r_[wall, floor]
+        true = make_T(so3_exp(np.radians([0.4, -1.5, 0.6])), 0.12 * np.array([1.0, 0.05, 0.15]) / 1.012)
+        a = project(X) + rng.normal(0, 0.1, (300, 2))
+        b = project((X - true[:3, 3]) @ true[:3, :3]) + rng.normal(0, 0.1, (300, 2))
+        _, mh = cv2.findHomography(a, b, cv2.RANSAC, 1.0)
+        assert mh.sum() > 0.8 * len(a)  # a plane for the homography test
+        assert _tracks_direction(a, b, K, fwd, TrackConfig(direction_homography_max=0.8)) is None
+        d = _tracks_direction(a, b, K, fwd, TrackConfig())
+        if d is not None:
+            taken += 1
+            assert angle(d, true[:3, 3] / np.linalg.norm(true[:3, 3])) < 15.0
+    assert taken >= 4  # 5 measured
+    a, b, true, K = _synthetic_tracks([1.0, 0.1, -0.2])
+    rng = np.random.default_rng(1)
+    bad = rng.random(len(a)) < 0.5
+    th, r = rng.uniform(0, 2 * np.pi, len(a)), rng.uniform(5, 20, len(a))
+    b = np.where(bad[:, None], b + np.c_[np.cos(th), np.sin(th)] * r[:, None], b)
+    d = _tracks_direction(a, b, K, fwd, TrackConfig())
+    assert d is not None and angle(d, true[:3, 3] / np.linalg.norm(true[:3, 3])) < 20.0
+    assert _tracks_direction(a, b, K, fwd, TrackConfig(direction_min_inliers=0.6)) is None
+    for bad_cfg in (dict(direction_min_inliers=1.5), dict(direction_homography_max=-1.0)):
+        with pytest.raises(ValueError):
+            TrackConfig(**bad_cfg)
+
+
+def test_the_previous_steps_direction_replaces_a_model_direction_the_tracks_reject():
+    """Sideways tracks (the synthetic 224x126 camera), the model's step
+    forward: the previous step's direction, 10 deg off the truth, fits the
+    tracks better and becomes the direction the tests start from; one that
+    points backwards does not, nor any with ``direction_previous`` off. On a
+    simulated handheld pair with the model's direction 90 deg off, the
+    refined step comes out closer to the true direction with it than without
+    it (``refine_step(..., d_prev=)``: 4.6 deg against 36 measured)."""
+    from abot_edge.tracks import _previous_fits_better
+
+    a, b, true, K = _synthetic_tracks([1.0, 0.1, -0.2])
+    t = true[:3, 3] / np.linalg.norm(true[:3, 3])
+    fwd = np.array([0.0, 0.0, 1.0])
+    model = make_T(true[:3, :3], 0.15 * fwd)
+    near = so3_exp(np.radians([0.0, 0.0, 10.0])) @ t
+    assert _previous_fits_better(a, b, K, fwd, near, model)
+    assert not _previous_fits_better(a, b, K, t, -fwd, make_T(true[:3, :3], 0.15 * t))
+    assert not _previous_fits_better(a, b, K, fwd, np.zeros(3), model)
+
+    angle = lambda u, v: np.degrees(np.arccos(np.clip(u @ v / np.linalg.norm(u) / np.linalg.norm(v), -1, 1)))  # noqa: E731
+    (g0, g1), depth, f, true = _pair("room", "handheld", 11)
+    t = true[:3, 3] / np.linalg.norm(true[:3, 3])
+    side = np.cross(t, [0.0, 1.0, 0.0])
+    bad = make_T(true[:3, :3], np.linalg.norm(true[:3, 3]) * side / np.linalg.norm(side))
+    d_prev = so3_exp(np.radians([0.0, 8.0, 0.0])) @ t
+    T_on, info_on = refine_step(g0, g1, depth, f, bad, TrackConfig(), d_prev=d_prev)
+    T_off, info_off = refine_step(g0, g1, depth, f, bad, TrackConfig(direction_previous=False), d_prev=d_prev)
+    assert info_on["direction_from_previous"] and not info_off["direction_from_previous"]
+    assert angle(T_on[:3, 3], t) < angle(T_off[:3, 3], t)
+    assert angle(T_on[:3, 3], t) < 10.0 and angle(T_off[:3, 3], t) > 20.0
+
+
 def test_a_direction_is_judged_at_the_rotation_that_suits_it():
     """A forward step with a 2-deg turn (points 4-40 m ahead, like a street):
     at a rotation 1.5 deg off in yaw the right direction fits the tracks
     badly (a yaw and a sideways step move distant points alike), at its own
     best rotation within the noise; a sideways direction stays a bad fit
     whatever the rotation (the near points' parallax tells them apart)."""
-    from abot_edge.tracks import _sampson_px2, _skew, direction_fit_px2
+    from abot_edge.tracks import _fit_directions, _sampson_px2, _skew, direction_fit_px2
 
     rng = np.random.default_rng(3)
     K = np.array([[160.0, 0, 111.5], [0, 160.0, 62.5], [0, 0, 1]])
@@ -167,6 +254,10 @@ def test_a_direction_is_judged_at_the_rotation_that_suits_it():
     assert _sampson_px2(_skew(-R_off @ fwd) @ R_off, x1, x2, 160.0) > 100 * noise
     assert direction_fit_px2(x1, x2, fwd, [R_off], 160.0) < 2 * noise
     assert direction_fit_px2(x1, x2, side, [R_off, R_true], 160.0) > 100 * noise
+    # several directions fitted in one batch: each as on its own
+    both = _fit_directions(x1, x2, np.stack([fwd, side]), R_off, 160.0)
+    alone = [direction_fit_px2(x1, x2, d, [R_off], 160.0) for d in (fwd, side)]
+    assert both == pytest.approx(alone, rel=1e-9)
 
 
 def test_the_window_depth_is_the_triangulated_shape_in_the_models_units():
@@ -377,12 +468,15 @@ def test_tracking_beside_the_graphs_gives_what_tracking_after_them_gives(tiny_pa
     cam = SimCamera("room", "handheld", n_frames=8, width=224, height=126, seed=22)
     with StreamingReconstructor(tiny_package, track_refine="direction", keep_image=True) as rec:
         for k, f in enumerate(cam):
-            before = rec._track_prev
+            before, step_prev = rec._track_prev, rec._step_prev
             r = rec.step(f.image)
             if k == 0:
                 continue
             g_prev, z_prev, f_prev = before
-            want, info = refine_step(g_prev, to_gray_u8(r.image), z_prev, f_prev, r.tracks["T_model"], rec.track_cfg)
+            d_prev = _direction_of(step_prev)
+            want, info = refine_step(
+                g_prev, to_gray_u8(r.image), z_prev, f_prev, r.tracks["T_model"], rec.track_cfg, d_prev=d_prev
+            )
             assert np.array_equal(r.T_prev_cur, want) and info["used"] == r.tracks["used"]
     assert rec._track_pool is None  # close() stopped the tracking thread
 
@@ -401,7 +495,7 @@ def test_tracks_at_the_cameras_resolution_follow_the_same_frames_and_survive_a_s
     with StreamingReconstructor(DEFAULT, track_refine=cfg, keep_image=True) as rec:
         assert (rec.H, rec.W) == (126, 224)
         for k, im in enumerate(imgs):
-            before = rec._track_prev
+            before, step_prev = rec._track_prev, rec._step_prev
             r = rec.step(im)
             assert rec._track_prev[0].shape == (378, 672)
             if k == 0:
@@ -409,7 +503,9 @@ def test_tracks_at_the_cameras_resolution_follow_the_same_frames_and_survive_a_s
             g_prev, z_prev, f_prev = before
             g_cur = to_gray_u8(fit_to(im.astype(np.float32) / 255, 378, 672, rec.package.input_fit))
             tracks = klt_tracks(g_prev, g_cur, cfg, 3)
-            want, info = refine_step(g_prev, g_cur, z_prev, f_prev, r.tracks["T_model"], cfg, tracks)
+            want, info = refine_step(
+                g_prev, g_cur, z_prev, f_prev, r.tracks["T_model"], cfg, tracks, d_prev=_direction_of(step_prev)
+            )
             assert np.array_equal(r.T_prev_cur, want) and info["used"] == r.tracks["used"] > 50
             assert r.tracks["tracks"] == len(tracks[0])
         fallbacks = rec.stats["track_fallbacks"]
