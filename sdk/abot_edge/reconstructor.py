@@ -25,7 +25,16 @@ from .runtime import RuntimeConfig, make_session
 from .se3 import PoseChain, inv_T, make_T, so3_exp, svd_orthogonalize, transform_points
 from .source import Frame
 from .stepfilter import DEFAULT_TAU_S, StepLengthFilter
-from .tracks import TrackConfig, klt_back, klt_tracks, off_axis_deg, refine_step, to_gray_u8
+from .tracks import (
+    TrackConfig,
+    epipolar,
+    klt_back,
+    klt_tracks,
+    off_axis_deg,
+    refine_step,
+    to_gray_u8,
+    track_pinhole,
+)
 
 log = logging.getLogger(__name__)
 
@@ -442,7 +451,7 @@ class StreamingReconstructor:
             raise InputError("step() while stream() is running: one frame feed at a time")
         frame, gray, focal = self._admit(image, timestamp)
         slot = self.index % 2
-        klt = self._submit_back(self._submit_tracks(gray))
+        klt = self._submit_back(self._submit_tracks(gray, focal))
         lat = {"encoder": self._encode(frame, slot, first=self.index == 0)}
         cur, T_prev_cur, dw, ds = self._decode(slot, lat)
         res, want = self._pose(T_prev_cur, dw, ds, slot, gray, klt, frame, timestamp, lat, dense)
@@ -501,7 +510,7 @@ class StreamingReconstructor:
                     continue
                 slot, first = pos[1] % 2, pos[1] == 0
                 pos[1] += 1
-                klt = self._submit_tracks(gray)
+                klt = self._submit_tracks(gray, focal)
                 return tag, ts, frame, gray, focal, slot, klt, self._encode(frame, slot, first)
             return None
 
@@ -579,18 +588,28 @@ class StreamingReconstructor:
         self._admit_ts = timestamp if timestamp is not None else self._admit_ts
         return frame, gray, None if self.focal_px is None else self._focal_in
 
-    def _submit_tracks(self, gray):
+    def _submit_tracks(self, gray, focal: float | None = None):
         """Start the KLT tracks from the previous admitted frame to this one
-        on the tracks' thread (None on the first frame and after a reset):
-        ``(tracks' future, previous track image, the one window_frames before
-        it or None, scale)`` for ``_submit_back``."""
+        on the tracks' thread (None on the first frame and after a reset),
+        and after them their essential matrix (``tracks.epipolar``: the part
+        of the tracks' direction test that does not need the model) at this
+        frame's focal (``_admit``'s; the model's: the previous frame's, which
+        the solve then checks it was for): ``(tracks' future, previous track
+        image, the one window_frames before it or None, scale, essential
+        matrix's future or None)`` for ``_submit_back``."""
         klt = None
         if gray is not None and self._gray_prev is not None:
             k = gray.shape[0] // self.H
             K = self.track_cfg.window_frames
             old = self._gray_back[-(K + 1)] if K and len(self._gray_back) >= K + 1 else None
             fwd = self._track_pool.submit(klt_tracks, self._gray_prev, gray, self.track_cfg, k)
-            klt = (fwd, self._gray_prev, old, k)
+            geo = None
+            prev = self._track_prev
+            f = focal if focal is not None else (prev[2] if prev is not None else None)
+            if self.track_cfg.direction == "tracks" and f is not None:
+                pin = track_pinhole(f, self.H, self.W)
+                geo = self._track_pool.submit(lambda: epipolar(*fwd.result(), pin))
+            klt = (fwd, self._gray_prev, old, k, geo)
         self._gray_prev = gray
         if gray is not None and self._gray_back.maxlen:
             self._gray_back.append(gray)
@@ -602,18 +621,19 @@ class StreamingReconstructor:
         the previous frame's corners tracked back ``window_frames`` frames on
         the tracks' thread after its tracks (forwards nothing is tracked back:
         neither the solve nor the window's scale would use it). ->
-        ``(tracks' future, back future or None, T_old_prev)``."""
+        ``(tracks' future, back future or None, T_old_prev, essential
+        matrix's future or None)``."""
         if klt is None:
             return None
-        fwd, g_prev, old, k = klt
+        fwd, g_prev, old, k, geo = klt
         if old is None or len(self._pose_back) < self._pose_back.maxlen:
-            return fwd, None, None
+            return fwd, None, None, geo
         T_op = inv_T(self._pose_back[0]) @ self._pose_back[-1]
         if off_axis_deg(T_op[:3, 3]) < self.track_cfg.window_min_angle_deg:
-            return fwd, None, None
+            return fwd, None, None, geo
         cfg = self.track_cfg
         back = self._track_pool.submit(lambda: klt_back(g_prev, old, fwd.result()[0], cfg, k))
-        return fwd, back, T_op
+        return fwd, back, T_op, geo
 
     def _encode(self, frame: np.ndarray, slot: int, first: bool) -> float:
         """The encoder on ``frame`` into token slot ``slot``; -> its ms."""
@@ -738,9 +758,10 @@ class StreamingReconstructor:
         """The model's step refined by the KLT tracks (tracked beside the
         graphs: ``klt``), with the previous frame's depth and focal."""
         t0 = time.perf_counter()
-        fwd, back, T_op = klt if klt is not None else (None, None, None)
+        fwd, back, T_op, geo = klt if klt is not None else (None, None, None, None)
         tracks = fwd.result() if fwd is not None else None  # waits only when the graphs were quicker
         window = (*back.result(), T_op) if back is not None else None
+        geometry = geo.result() if geo is not None else None
         track_info = None
         if T_prev_cur is not None and self._track_prev is not None:
             g_prev, z_prev, f_prev = self._track_prev
@@ -749,7 +770,7 @@ class StreamingReconstructor:
             S = self._step_prev
             d_prev = None if S is None else S[:3, :3].T @ S[:3, 3]
             T_prev_cur, track_info = refine_step(
-                g_prev, gray, z_prev, f_prev, T_model, self.track_cfg, tracks, window, d_prev
+                g_prev, gray, z_prev, f_prev, T_model, self.track_cfg, tracks, window, d_prev, geometry
             )
             track_info.update(T_model=T_model, focal_px=f_prev)
             self.stats["track_fallbacks"] += int(track_info["used"] == 0)

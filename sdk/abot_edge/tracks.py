@@ -498,42 +498,89 @@ def rotation_parallax_px(a: np.ndarray, b: np.ndarray, K: np.ndarray, R: np.ndar
     return float(np.median(np.linalg.norm(rot[:, :2] / rot[:, 2:] - b, axis=1)))
 
 
+@dataclass(frozen=True)
+class Epipolar:
+    """The tracks' own essential matrix (5-point RANSAC, 1 px) at the pinhole
+    ``K``: what ``_tracks_direction`` needs that does not depend on the model,
+    so the reconstructor computes it on the tracks' thread beside the graphs
+    (``epipolar``). ``n``: its inliers (0: none found); ``x1``, ``x2``: the
+    inliers normalised; ``d``: the camera's motion direction (unit, previous
+    camera); ``R``: ``X_cur = R X_prev``; ``parallax_px``: the inliers'
+    motion left after ``R`` (median); ``fit_px2``: E's median Sampson
+    distance on them."""
+
+    K: np.ndarray
+    tracks: int
+    n: int
+    x1: np.ndarray | None = None
+    x2: np.ndarray | None = None
+    d: np.ndarray | None = None
+    R: np.ndarray | None = None
+    parallax_px: float = 0.0
+    fit_px2: float = 0.0
+
+    def fits(self, K: np.ndarray, tracks: int) -> bool:
+        """Computed for these tracks at this pinhole."""
+        return self.tracks == tracks and np.array_equal(self.K, K)
+
+
+def epipolar(a: np.ndarray, b: np.ndarray, K: np.ndarray) -> Epipolar:
+    """The tracks' essential matrix ``a -> b`` at ``K`` (see ``Epipolar``)."""
+    import cv2
+
+    none = Epipolar(K, len(a), 0)
+    if len(a) < 5:
+        return none
+    try:
+        E, m = cv2.findEssentialMat(a, b, K, cv2.RANSAC, 0.999, 1.0)
+        if E is None or E.shape != (3, 3):
+            return none
+        n, R, t, m = cv2.recoverPose(E, a, b, K, mask=m)
+    except cv2.error:  # degenerate: no parallax, too few distinct tracks
+        return none
+    if n == 0:
+        return none
+    inl = m.ravel() > 0
+    Ki = np.linalg.inv(K)
+    x1, x2 = np.c_[a[inl], np.ones(n)] @ Ki.T, np.c_[b[inl], np.ones(n)] @ Ki.T
+    t = t.ravel() / np.linalg.norm(t)  # X_cur = R X_prev + t
+    par = rotation_parallax_px(a[inl], b[inl], K, R)
+    fit = max(_sampson_px2(_skew(t) @ R, x1, x2, K[0, 0]), 0.05**2)
+    return Epipolar(K, len(a), int(n), x1, x2, -R.T @ t, R, par, fit)
+
+
 def _tracks_direction(
-    a: np.ndarray, b: np.ndarray, K: np.ndarray, d_model: np.ndarray, cfg, R_model: np.ndarray | None = None
+    a: np.ndarray,
+    b: np.ndarray,
+    K: np.ndarray,
+    d_model: np.ndarray,
+    cfg,
+    R_model: np.ndarray | None = None,
+    geometry: Epipolar | None = None,
 ) -> np.ndarray | None:
     """The camera's motion direction (unit, previous camera) from the tracks'
     essential matrix where it is measured and the model's ``d_model`` is not
     (see ``TrackConfig``), else None. ``R_model``: the model's rotation
-    (``X_cur = R X_prev``), a start for the rotation that suits ``d_model``."""
+    (``X_cur = R X_prev``), a start for the rotation that suits ``d_model``;
+    ``geometry``: ``epipolar(a, b, K)`` when already computed."""
     import cv2
 
     if len(a) < max(15, cfg.min_tracks):
         return None
-    try:
-        E, m = cv2.findEssentialMat(a, b, K, cv2.RANSAC, 0.999, 1.0)
-        if E is None or E.shape != (3, 3):
-            return None
-        n, R, t, m = cv2.recoverPose(E, a, b, K, mask=m)
-    except cv2.error:  # degenerate: no parallax, too few distinct tracks
+    g = geometry if geometry is not None and geometry.fits(K, len(a)) else epipolar(a, b, K)
+    n = g.n
+    if n == 0 or n < cfg.direction_min_inliers * len(a):
         return None
-    inl = m.ravel() > 0
-    if n < cfg.direction_min_inliers * len(a):
+    if g.parallax_px < cfg.direction_parallax_px:
         return None
-    if rotation_parallax_px(a[inl], b[inl], K, R) < cfg.direction_parallax_px:
+    if np.degrees(np.arccos(np.clip(g.d @ d_model, -1.0, 1.0))) <= cfg.direction_min_deg:
         return None
-    Ki = np.linalg.inv(K)
-    x1, x2 = np.c_[a[inl], np.ones(n)] @ Ki.T, np.c_[b[inl], np.ones(n)] @ Ki.T
-    t = t.ravel() / np.linalg.norm(t)  # X_cur = R X_prev + t
-    d = -R.T @ t  # the camera's motion in the previous frame
-    if np.degrees(np.arccos(np.clip(d @ d_model, -1.0, 1.0))) <= cfg.direction_min_deg:
-        return None
-    f = K[0, 0]
-    fit_e = max(_sampson_px2(_skew(t) @ R, x1, x2, f), 0.05**2)
     # the model's direction at the rotation that suits it best (from the
     # essential matrix's and the model's own): judged at E's alone, a yaw E
     # took for a sideways step left a right forward step a bad fit (the
     # simulator's street drives at 4 and 15 fps)
-    if direction_fit_px2(x1, x2, d_model, [R] if R_model is None else [R, R_model], f, 4.0 * fit_e) <= 4.0 * fit_e:
+    starts = [g.R] if R_model is None else [g.R, R_model]
+    if direction_fit_px2(g.x1, g.x2, d_model, starts, K[0, 0], 4.0 * g.fit_px2) <= 4.0 * g.fit_px2:
         return None
     if cfg.direction_homography_max > 0:
         # a homography that explains nearly as many tracks (a plane: the
@@ -543,7 +590,7 @@ def _tracks_direction(
         _, mh = cv2.findHomography(a, b, cv2.RANSAC, 1.0)
         if mh is not None and mh.sum() >= cfg.direction_homography_max * n:
             return None
-    return d
+    return g.d
 
 
 def _previous_fits_better(
@@ -591,6 +638,12 @@ def _pnp_anchor(X: np.ndarray, b: np.ndarray, K: np.ndarray, px: float) -> tuple
     return (x, int(len(inl))) if ok and np.isfinite(x).all() else (np.zeros(6), 0)
 
 
+def track_pinhole(focal_px: float, H: int, W: int) -> np.ndarray:
+    """The pinhole ``refine_step`` works at: ``focal_px``, the principal
+    point at the centre of the ``H x W`` input."""
+    return np.array([[focal_px, 0, W / 2 - 0.5], [0, focal_px, H / 2 - 0.5], [0, 0, 1.0]])
+
+
 def refine_step(
     gray_prev: np.ndarray,
     gray_cur: np.ndarray,
@@ -601,6 +654,7 @@ def refine_step(
     tracks: tuple[np.ndarray, np.ndarray] | None = None,
     window: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
     d_prev: np.ndarray | None = None,
+    geometry: Epipolar | None = None,
 ) -> tuple[np.ndarray, dict]:
     """The model's ``T_prev_cur`` ``[4, 4]`` refined by tracks (see the module
     docstring). ``depth_prev`` ``[H, W]``: the previous frame's depth (model
@@ -609,7 +663,8 @@ def refine_step(
     cfg)`` when already computed (the reconstructor tracks while the graphs
     run); ``d_prev``: the previous step's direction (unit, in this step's
     first camera: ``TrackConfig.direction_previous``), None where there is
-    none. Returns the refined pose and ``{tracks, used, rot_change_deg,
+    none; ``geometry``: ``epipolar(tracks, K)`` when already computed (used
+    only where it is for these tracks at this focal). Returns the refined pose and ``{tracks, used, rot_change_deg,
     anchored, direction_from_previous, direction_from_tracks}``
     (``anchored``: the PnP anchor's inliers, 0 where the solve started at the
     model's pose; ``direction_from_previous``: the tests of the tracks'
@@ -628,8 +683,8 @@ def refine_step(
     info["tracks"] = len(a)
     if len(a) < cfg.min_tracks:
         return T_prev_cur, info
-    cx, cy = W / 2 - 0.5, H / 2 - 0.5  # the image centre in OpenCV pixel coordinates
-    K = np.array([[focal_px, 0, cx], [0, focal_px, cy], [0, 0, 1.0]])
+    K = track_pinhole(focal_px, H, W)
+    cx, cy = K[0, 2], K[1, 2]  # the image centre in OpenCV pixel coordinates
     T_model = T_prev_cur
     length = np.linalg.norm(T_prev_cur[:3, 3])
     if cfg.direction == "tracks" and length > 1e-12:
@@ -641,7 +696,7 @@ def refine_step(
         ):
             d_start = d_prev / np.linalg.norm(d_prev)
             info["direction_from_previous"] = True
-        d = _tracks_direction(a, b, K, d_start, cfg, T_prev_cur[:3, :3].T)
+        d = _tracks_direction(a, b, K, d_start, cfg, T_prev_cur[:3, :3].T, geometry)
         if d is not None or info["direction_from_previous"]:
             T_prev_cur = T_prev_cur.copy()
             T_prev_cur[:3, 3] = (d_start if d is None else d) * length

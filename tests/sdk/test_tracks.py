@@ -228,6 +228,28 @@ def test_the_previous_steps_direction_replaces_a_model_direction_the_tracks_reje
     assert angle(T_on[:3, 3], t) < 10.0 and angle(T_off[:3, 3], t) > 20.0
 
 
+def test_the_essential_matrix_computed_ahead_is_used_only_for_its_own_tracks_and_focal():
+    """``epipolar`` (what the reconstructor computes on the tracks' thread)
+    handed to the direction test gives the direction it computes itself; one
+    for another focal or other tracks is not used (the test computes its
+    own), so a stale one cannot change a step."""
+    from abot_edge.tracks import _tracks_direction, epipolar
+
+    cfg = TrackConfig()
+    a, b, true, K = _synthetic_tracks([1.0, 0.1, -0.2])
+    fwd = np.array([0.0, 0.0, 1.0])
+    d = _tracks_direction(a, b, K, fwd, cfg)
+    g = epipolar(a, b, K)
+    assert g.fits(K, len(a)) and g.n > 0.9 * len(a)
+    assert np.array_equal(_tracks_direction(a, b, K, fwd, cfg, None, g), d)
+    K2 = K.copy()
+    K2[0, 0] = K2[1, 1] = 120.0
+    stale = epipolar(a, b, K2)
+    assert not stale.fits(K, len(a)) and not g.fits(K, len(a) - 1)
+    assert np.array_equal(_tracks_direction(a, b, K, fwd, cfg, None, stale), d)
+    assert epipolar(a[:3], b[:3], K).n == 0  # too few tracks: no essential matrix
+
+
 def test_a_direction_is_judged_at_the_rotation_that_suits_it():
     """A forward step with a 2-deg turn (points 4-40 m ahead, like a street):
     at a rotation 1.5 deg off in yaw the right direction fits the tracks
