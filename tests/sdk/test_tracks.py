@@ -474,8 +474,11 @@ def test_reconstructor_track_refine_pose_only(tiny_package):
             assert np.array_equal(r.T_prev_cur[:3, 3], T[:3, 3])
             assert np.array_equal(r.tracks["T_model"], T)  # the model's own step, before the tracks
             assert r.tracks["focal_px"] > 0 or r.tracks["used"] == 0
-        rec.reset()
-        assert rec.step(imgs[0]).tracks is None and rec.step(imgs[1]).tracks is not None
+        assert rec._step_prev is not None and np.array_equal(rec._step_prev, out[-1].T_prev_cur)
+        rec.reset()  # the previous step's direction goes with the stream
+        assert rec._step_prev is None
+        assert rec.step(imgs[0]).tracks is None and rec._step_prev is None
+        assert rec.step(imgs[1]).tracks is not None
     with StreamingReconstructor(tiny_package, dense_every=3, track_refine="direction") as rec:
         out = [rec.step(im) for im in imgs]
         assert [r.points_cam is not None for r in out] == [i % 3 == 0 for i in range(8)]
