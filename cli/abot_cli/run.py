@@ -259,7 +259,8 @@ def run_stream(
             "track_fallbacks": rec.stats["track_fallbacks"],
             "track_steps_shrunk": rec.stats["track_steps_shrunk"],  # the parallax check: a still camera
             "track_anchored": rec.stats["track_anchored"],  # solved from the tracks' PnP: a wide baseline
-            # the tracks' tests started from the previous step's direction, not the model's
+            # the solve started from the previous step's rotation / direction, not the model's
+            "track_rotation_from_previous": rec.stats["track_rotation_from_previous"],
             "track_direction_from_previous": rec.stats["track_direction_from_previous"],
             "track_direction_from_tracks": rec.stats["track_direction_from_tracks"],  # the model's direction replaced
             "track_window_depth": rec.stats["track_window_depth"],  # lifted on depth triangulated over the window

@@ -314,12 +314,14 @@ class StreamingReconstructor:
             "track_fallbacks": 0,
             "track_steps_shrunk": 0,
             "track_anchored": 0,
+            "track_rotation_from_previous": 0,
             "track_direction_from_previous": 0,
             "track_direction_from_tracks": 0,
             "track_window_depth": 0,
         }
         self._track_prev: tuple[np.ndarray, np.ndarray, float] | None = None  # gray, depth, focal of frame n-1
-        self._step_prev: np.ndarray | None = None  # the chain's last step (TrackConfig.direction_previous)
+        # the chain's last step (TrackConfig.rotation_previous, direction_previous)
+        self._step_prev: np.ndarray | None = None
         self._gray_prev: np.ndarray | None = None  # the last admitted frame's track image
         # the window depth (TrackConfig.window_frames = K): the track images of
         # the last admitted frames (K + 2: one may be a frame read ahead and
@@ -768,14 +770,15 @@ class StreamingReconstructor:
             T_model = T_prev_cur
             # the previous step's direction in this step's first camera
             S = self._step_prev
-            d_prev = None if S is None else S[:3, :3].T @ S[:3, 3]
+            d_prev, R_prev = (None, None) if S is None else (S[:3, :3].T @ S[:3, 3], S[:3, :3])
             T_prev_cur, track_info = refine_step(
-                g_prev, gray, z_prev, f_prev, T_model, self.track_cfg, tracks, window, d_prev, geometry
+                g_prev, gray, z_prev, f_prev, T_model, self.track_cfg, tracks, window, d_prev, geometry, R_prev
             )
             track_info.update(T_model=T_model, focal_px=f_prev)
             self.stats["track_fallbacks"] += int(track_info["used"] == 0)
             self.stats["track_steps_shrunk"] += int("length_scale" in track_info)
             self.stats["track_anchored"] += int(track_info["anchored"] > 0)
+            self.stats["track_rotation_from_previous"] += int(track_info["rotation_from_previous"])
             self.stats["track_direction_from_previous"] += int(track_info["direction_from_previous"])
             self.stats["track_direction_from_tracks"] += int(track_info["direction_from_tracks"])
             self.stats["track_window_depth"] += int(track_info["window_points"] > 0)

@@ -62,7 +62,12 @@ at the rotation that suits it best it does not, and the consecutive
 parallax, too few inliers, a direction the model's fits as well), the
 previous step's direction is the better guess on real footage: it becomes
 the prior's where it fits the tracks better than the model's (each at the
-rotation that suits it best), and the tests above start from it.
+rotation that suits it best), and the tests above start from it. Likewise
+the previous step's rotation (a constant angular velocity) is the pose the
+solve starts from, and the prior's centre, where it leaves the tracks less
+motion than the model's rotation does (``TrackConfig.rotation_previous``):
+on real footage unlike its training the model's rotation is the noisier
+guess (TartanAir: 2.3 deg per frame of yaw noise).
 
 The window depth: the model's depth is a prior with the wrong shape on real
 footage (a tilt, a room's far wall), and with ``depth_rel`` 8 the solve
@@ -150,6 +155,11 @@ class TrackConfig:
     (consecutive and wide-baseline) and the simulator's tables in
     docs/evaluation.md.
 
+    ``rotation_previous`` (on by default): the previous step's rotation (a
+    constant angular velocity) replaces the model's as the pose the solve
+    starts from and the prior's centre where it leaves the tracks less
+    motion (``rotation_parallax_px``, median) than the model's does.
+
     The window depth (see the module docstring): ``window_frames`` back
     (0: off), a corner's depth held where it triangulates to at most
     ``window_depth_rel_max`` relative error at ``window_sigma_px`` of track
@@ -198,6 +208,7 @@ class TrackConfig:
     direction_min_deg: float = 30.0
     direction_min_inliers: float = 0.4
     direction_previous: bool = True
+    rotation_previous: bool = True
     direction_homography_max: float = 0.0
     max_scale: int = 1
     window_frames: int = WINDOW_FRAMES
@@ -611,6 +622,7 @@ def _previous_fits_better(
 
 def _model_kept(info: dict) -> dict:
     """``info`` of a solve that gave up: the model's pose comes back as it was."""
+    info["rotation_from_previous"] = False
     info["direction_from_previous"] = False
     info["direction_from_tracks"] = False
     info["anchored"] = 0
@@ -655,6 +667,7 @@ def refine_step(
     window: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
     d_prev: np.ndarray | None = None,
     geometry: Epipolar | None = None,
+    R_prev: np.ndarray | None = None,
 ) -> tuple[np.ndarray, dict]:
     """The model's ``T_prev_cur`` ``[4, 4]`` refined by tracks (see the module
     docstring). ``depth_prev`` ``[H, W]``: the previous frame's depth (model
@@ -664,10 +677,13 @@ def refine_step(
     run); ``d_prev``: the previous step's direction (unit, in this step's
     first camera: ``TrackConfig.direction_previous``), None where there is
     none; ``geometry``: ``epipolar(tracks, K)`` when already computed (used
-    only where it is for these tracks at this focal). Returns the refined pose and ``{tracks, used, rot_change_deg,
-    anchored, direction_from_previous, direction_from_tracks}``
+    only where it is for these tracks at this focal); ``R_prev``: the
+    previous step's rotation (``TrackConfig.rotation_previous``). Returns the
+    refined pose and ``{tracks, used, rot_change_deg, anchored,
+    rotation_from_previous, direction_from_previous, direction_from_tracks}``
     (``anchored``: the PnP anchor's inliers, 0 where the solve started at the
-    model's pose; ``direction_from_previous``: the tests of the tracks'
+    model's pose; ``rotation_from_previous``: it started from the previous
+    step's rotation; ``direction_from_previous``: the tests of the tracks'
     direction started from the previous step's; ``direction_from_tracks``:
     the prior held the tracks' direction); with fewer than ``min_tracks``
     usable tracks the model's pose comes back unchanged (``used`` 0)."""
@@ -675,7 +691,7 @@ def refine_step(
 
     H, W = depth_prev.shape
     info = {"tracks": 0, "used": 0, "rot_change_deg": 0.0, "anchored": 0}
-    info.update(direction_from_previous=False, direction_from_tracks=False)
+    info.update(rotation_from_previous=False, direction_from_previous=False, direction_from_tracks=False)
     info["window_points"] = 0
     if not (np.isfinite(focal_px) and focal_px > 0):
         return T_prev_cur, info
@@ -686,6 +702,15 @@ def refine_step(
     K = track_pinhole(focal_px, H, W)
     cx, cy = K[0, 2], K[1, 2]  # the image centre in OpenCV pixel coordinates
     T_model = T_prev_cur
+    if (
+        cfg.rotation_previous
+        and R_prev is not None
+        and len(a) >= 15
+        and rotation_parallax_px(a, b, K, R_prev.T) < rotation_parallax_px(a, b, K, T_prev_cur[:3, :3].T)
+    ):
+        T_prev_cur = T_prev_cur.copy()
+        T_prev_cur[:3, :3] = R_prev
+        info["rotation_from_previous"] = True
     length = np.linalg.norm(T_prev_cur[:3, 3])
     if cfg.direction == "tracks" and length > 1e-12:
         d_start = T_prev_cur[:3, 3] / length

@@ -19,9 +19,11 @@ def rot_deg(R):
     return float(np.degrees(np.linalg.norm(so3_log(R))))
 
 
-def _direction_of(step):
-    """A chain step's direction in the step's end camera (``refine_step``'s ``d_prev`` for the next step)."""
-    return None if step is None else step[:3, :3].T @ step[:3, 3]
+def _previous(step):
+    """``refine_step``'s ``d_prev`` and ``R_prev`` for the step after the chain's ``step``."""
+    if step is None:
+        return {"d_prev": None, "R_prev": None}
+    return {"d_prev": step[:3, :3].T @ step[:3, 3], "R_prev": step[:3, :3]}
 
 
 def _pair(scene, traj, seed):
@@ -248,6 +250,29 @@ def test_the_essential_matrix_computed_ahead_is_used_only_for_its_own_tracks_and
     assert not stale.fits(K, len(a)) and not g.fits(K, len(a) - 1)
     assert np.array_equal(_tracks_direction(a, b, K, fwd, cfg, None, stale), d)
     assert epipolar(a[:3], b[:3], K).n == 0  # too few tracks: no essential matrix
+
+
+def test_the_previous_steps_rotation_is_the_start_where_it_explains_the_tracks_better():
+    """A simulated handheld pair: the model's rotation 3 deg off, the
+    previous step's within 0.3 deg of this one's (a constant angular
+    velocity): the solve starts from the previous one (``R_prev``) and ends
+    at least as close to the truth (0.015 deg against 0.055 measured); a previous rotation 4 deg off where the
+    model's is right is not taken, nor any with ``rotation_previous`` off."""
+    (g0, g1), depth, f, true = _pair("room", "handheld", 11)
+    R_true = true[:3, :3]
+    model = make_T(R_true @ so3_exp(np.radians([1.5, -2.5, 0.8])), true[:3, 3])
+    near = R_true @ so3_exp(np.radians([0.2, 0.1, -0.15]))
+    T_on, info_on = refine_step(g0, g1, depth, f, model, TrackConfig(), R_prev=near)
+    T_off, info_off = refine_step(g0, g1, depth, f, model, TrackConfig(rotation_previous=False), R_prev=near)
+    assert info_on["rotation_from_previous"] and not info_off["rotation_from_previous"]
+    assert rot_deg(T_on[:3, :3].T @ R_true) <= rot_deg(T_off[:3, :3].T @ R_true) + 1e-9
+    assert rot_deg(T_on[:3, :3].T @ R_true) < 0.3
+    far = R_true @ so3_exp(np.radians([0.0, 4.0, 0.0]))
+    right = make_T(R_true, true[:3, 3])
+    assert not refine_step(g0, g1, depth, f, right, TrackConfig(), R_prev=far)[1]["rotation_from_previous"]
+    # no previous step: the model's own start, as before
+    T_none, info_none = refine_step(g0, g1, depth, f, model, TrackConfig())
+    assert not info_none["rotation_from_previous"] and np.array_equal(T_none, T_off)
 
 
 def test_a_direction_is_judged_at_the_rotation_that_suits_it():
@@ -498,9 +523,8 @@ def test_tracking_beside_the_graphs_gives_what_tracking_after_them_gives(tiny_pa
             if k == 0:
                 continue
             g_prev, z_prev, f_prev = before
-            d_prev = _direction_of(step_prev)
             want, info = refine_step(
-                g_prev, to_gray_u8(r.image), z_prev, f_prev, r.tracks["T_model"], rec.track_cfg, d_prev=d_prev
+                g_prev, to_gray_u8(r.image), z_prev, f_prev, r.tracks["T_model"], rec.track_cfg, **_previous(step_prev)
             )
             assert np.array_equal(r.T_prev_cur, want) and info["used"] == r.tracks["used"]
     assert rec._track_pool is None  # close() stopped the tracking thread
@@ -529,7 +553,7 @@ def test_tracks_at_the_cameras_resolution_follow_the_same_frames_and_survive_a_s
             g_cur = to_gray_u8(fit_to(im.astype(np.float32) / 255, 378, 672, rec.package.input_fit))
             tracks = klt_tracks(g_prev, g_cur, cfg, 3)
             want, info = refine_step(
-                g_prev, g_cur, z_prev, f_prev, r.tracks["T_model"], cfg, tracks, d_prev=_direction_of(step_prev)
+                g_prev, g_cur, z_prev, f_prev, r.tracks["T_model"], cfg, tracks, **_previous(step_prev)
             )
             assert np.array_equal(r.T_prev_cur, want) and info["used"] == r.tracks["used"] > 50
             assert r.tracks["tracks"] == len(tracks[0])
