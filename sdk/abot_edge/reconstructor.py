@@ -763,12 +763,13 @@ class StreamingReconstructor:
         fwd, back, T_op, geo = klt if klt is not None else (None, None, None, None)
         tracks = fwd.result() if fwd is not None else None  # waits only when the graphs were quicker
         window = (*back.result(), T_op) if back is not None else None
-        geometry = geo.result() if geo is not None else None
+        # an essential matrix that failed on the thread is computed again by the solve
+        geometry = _quiet_result(geo)
         track_info = None
         if T_prev_cur is not None and self._track_prev is not None:
             g_prev, z_prev, f_prev = self._track_prev
             T_model = T_prev_cur
-            # the previous step's direction in this step's first camera
+            # the previous step's rotation, and its direction in this step's first camera
             S = self._step_prev
             d_prev, R_prev = (None, None) if S is None else (S[:3, :3].T @ S[:3, 3], S[:3, :3])
             T_prev_cur, track_info = refine_step(

@@ -530,6 +530,26 @@ def test_tracking_beside_the_graphs_gives_what_tracking_after_them_gives(tiny_pa
     assert rec._track_pool is None  # close() stopped the tracking thread
 
 
+def test_an_essential_matrix_that_fails_on_the_tracks_thread_is_computed_again(tiny_package, monkeypatch):
+    """The reconstructor's essential matrix ahead of the solve is an
+    optimisation: where it raises on the tracks' thread the solve computes
+    its own, and the steps are those of a run where it worked."""
+    import abot_edge.reconstructor as rc
+
+    cam = SimCamera("room", "handheld", n_frames=6, width=224, height=126, seed=24)
+    imgs = [f.image for f in cam]
+    with StreamingReconstructor(tiny_package, track_refine="direction", focal_px=cam.K[0, 0]) as rec:
+        want = [rec.step(im).T_prev_cur for im in imgs]
+
+    def broken(*args):
+        raise RuntimeError("essential matrix failed")
+
+    monkeypatch.setattr(rc, "epipolar", broken)
+    with StreamingReconstructor(tiny_package, track_refine="direction", focal_px=cam.K[0, 0]) as rec:
+        got = [rec.step(im).T_prev_cur for im in imgs]
+    assert got[0] is None and all(np.array_equal(g, w) for g, w in zip(got[1:], want[1:], strict=True))
+
+
 def test_tracks_at_the_cameras_resolution_follow_the_same_frames_and_survive_a_size_change():
     """``max_scale`` 3 on a 672x378 camera: the tracks run on the frame at 3x
     the input (the same window), and the refined step is ``refine_step`` on
