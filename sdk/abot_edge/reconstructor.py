@@ -595,8 +595,10 @@ class StreamingReconstructor:
         on the tracks' thread (None on the first frame and after a reset),
         and after them their essential matrix (``tracks.epipolar``: the part
         of the tracks' direction test that does not need the model) at this
-        frame's focal (``_admit``'s; the model's: the previous frame's, which
-        the solve then checks it was for): ``(tracks' future, previous track
+        frame's focal (``_admit``'s; with the model's focal only when
+        stepping, where the previous frame's is already known; in
+        ``stream()`` its dense head has not run yet, and the solve computes
+        the essential matrix itself): ``(tracks' future, previous track
         image, the one window_frames before it or None, scale, essential
         matrix's future or None)`` for ``_submit_back``."""
         klt = None
@@ -607,7 +609,7 @@ class StreamingReconstructor:
             fwd = self._track_pool.submit(klt_tracks, self._gray_prev, gray, self.track_cfg, k)
             geo = None
             prev = self._track_prev
-            f = focal if focal is not None else (prev[2] if prev is not None else None)
+            f = focal if focal is not None else (prev[2] if prev is not None and not self._streaming else None)
             if self.track_cfg.direction == "tracks" and f is not None:
                 pin = track_pinhole(f, self.H, self.W)
                 geo = self._track_pool.submit(lambda: epipolar(*fwd.result(), pin))

@@ -24,16 +24,27 @@ def reorthonormalize(R: np.ndarray) -> np.ndarray:
     return svd_orthogonalize(np.asarray(R).reshape(*np.shape(R)[:-2], 9))
 
 
+def skew(v: np.ndarray) -> np.ndarray:
+    """Cross-product matrices: ``[..., 3]`` -> ``[..., 3, 3]`` (``skew(v) @ x == v x x``)."""
+    v = np.asarray(v, dtype=np.float64)
+    S = np.zeros(v.shape + (3,))
+    S[..., 0, 1], S[..., 0, 2], S[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    S[..., 1, 0], S[..., 2, 0], S[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
+    return S
+
+
 def so3_exp(w: np.ndarray) -> np.ndarray:
-    """Axis-angle ``[3]`` (rad) -> rotation ``[3, 3]`` (Rodrigues)."""
-    w = np.asarray(w, dtype=np.float64).reshape(3)
-    th2 = float(w @ w)
-    if th2 < 1e-8:
-        a, b = 1 - th2 / 6, 0.5 - th2 / 24
-    else:
-        th = np.sqrt(th2)
-        a, b = np.sin(th) / th, (1 - np.cos(th)) / th2
-    Wx = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
+    """Axis-angle ``[3]`` (rad) -> rotation ``[3, 3]`` (Rodrigues); a batch
+    ``[..., 3]`` -> ``[..., 3, 3]``, row by row the same."""
+    w = np.asarray(w, dtype=np.float64)
+    if w.ndim == 1:
+        w = w.reshape(3)
+    th2 = np.sum(w * w, -1)[..., None, None]
+    small = th2 < 1e-8
+    th = np.sqrt(np.where(small, 1.0, th2))
+    a = np.where(small, 1 - th2 / 6, np.sin(th) / th)
+    b = np.where(small, 0.5 - th2 / 24, (1 - np.cos(th)) / np.where(small, 1.0, th2))
+    Wx = skew(w)
     return np.eye(3) + a * Wx + b * (Wx @ Wx)
 
 

@@ -93,11 +93,12 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from .se3 import inv_T
+from .se3 import inv_T, skew, so3_exp
 
 MODES = ("rotation", "direction", "full")
 DIRECTIONS = ("tracks", "model")
 WINDOW_FRAMES = 10  # the oldest frame of the model's KV window (11 frames) before the previous one
+MIN_GEOMETRY_TRACKS = 15  # the fewest tracks an essential matrix or a rotation is judged on
 
 
 @dataclass(frozen=True)
@@ -371,10 +372,8 @@ def window_depth(
     many times the chain's translation between the two frames is longer than
     the model's depth makes it; nan where no corner is good); no corner good
     where fewer than ``window_min_points`` are before the ratio test."""
-    n = len(a)
     f = K[0, 0]
-    Ki = np.linalg.inv(K)
-    xp, xo = np.c_[a, np.ones(n)] @ Ki.T, np.c_[a_old, np.ones(n)] @ Ki.T
+    xp, xo = _normalised(a, K), _normalised(a_old, K)
     R, t = T_old_prev[:3, :3], T_old_prev[:3, 3]
     rx = xp @ R.T  # the corners' rays in the old camera
     c, d = np.cross(xo, rx), np.cross(xo, t)
@@ -392,7 +391,7 @@ def window_depth(
         good = ok & np.isfinite(z) & (z > 0) & np.isfinite(rel) & (rel < cfg.window_depth_rel_max)
         good &= (res < 2 * cfg.window_sigma_px) & np.isfinite(z_model) & (z_model > 1e-3)
     if good.sum() < cfg.window_min_points:
-        return z, rel, np.zeros(n, bool), float("nan")
+        return z, rel, np.zeros(len(a), bool), float("nan")
     s = float(np.median(z[good] / z_model[good]))
     with np.errstate(all="ignore"):
         r = z / (s * np.where(good, z_model, 1.0))
@@ -400,27 +399,9 @@ def window_depth(
     return z / s, rel, good, s
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
-def _skew_many(v: np.ndarray) -> np.ndarray:
-    """``[B, 3]`` -> ``[B, 3, 3]`` cross-product matrices."""
-    S = np.zeros((len(v), 3, 3))
-    S[:, 0, 1], S[:, 0, 2], S[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
-    S[:, 1, 0], S[:, 2, 0], S[:, 2, 1] = v[:, 2], -v[:, 1], v[:, 0]
-    return S
-
-
-def _so3_exp_many(w: np.ndarray) -> np.ndarray:
-    """``se3.so3_exp`` of each row of ``w`` ``[B, 3]`` -> ``[B, 3, 3]``."""
-    th2 = np.sum(w * w, 1)
-    small = th2 < 1e-8
-    th = np.sqrt(np.where(small, 1.0, th2))
-    a = np.where(small, 1 - th2 / 6, np.sin(th) / th)
-    b = np.where(small, 0.5 - th2 / 24, (1 - np.cos(th)) / np.where(small, 1.0, th2))
-    Wx = _skew_many(w)
-    return np.eye(3) + a[:, None, None] * Wx + b[:, None, None] * (Wx @ Wx)
+def _normalised(p: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Pixels ``[N, 2]`` -> homogeneous normalised image coordinates ``[N, 3]`` at ``K``."""
+    return np.c_[p, np.ones(len(p))] @ np.linalg.inv(K).T
 
 
 def _sampson_px2(E: np.ndarray, x1: np.ndarray, x2: np.ndarray, f: float) -> float:
@@ -469,8 +450,8 @@ def _fit_directions(
 
     def res(W):
         """Residuals ``[k, 4, N]`` at each direction's ``W [k, 3]`` and its steps."""
-        R = (_so3_exp_many((W[:, None] + probe).reshape(-1, 3)) @ R0).reshape(k, 4, 3, 3)
-        E = (_skew_many(-(R @ D[:, None, :, None])[..., 0].reshape(-1, 3)).reshape(k, 4, 3, 3)) @ R
+        R = so3_exp(W[:, None] + probe) @ R0  # [k, 4, 3, 3]
+        E = skew(-(R @ D[:, None, :, None])[..., 0]) @ R
         Ex1, Etx2 = x1 @ E.transpose(0, 1, 3, 2), x2 @ E  # [k, 4, N, 3]
         den = Ex1[..., 0] ** 2 + Ex1[..., 1] ** 2 + Etx2[..., 0] ** 2 + Etx2[..., 1] ** 2
         return np.sum(x2 * Ex1, -1) / np.sqrt(np.maximum(den, 1e-18))
@@ -552,11 +533,10 @@ def epipolar(a: np.ndarray, b: np.ndarray, K: np.ndarray) -> Epipolar:
     if n == 0:
         return none
     inl = m.ravel() > 0
-    Ki = np.linalg.inv(K)
-    x1, x2 = np.c_[a[inl], np.ones(n)] @ Ki.T, np.c_[b[inl], np.ones(n)] @ Ki.T
+    x1, x2 = _normalised(a[inl], K), _normalised(b[inl], K)
     t = t.ravel() / np.linalg.norm(t)  # X_cur = R X_prev + t
     par = rotation_parallax_px(a[inl], b[inl], K, R)
-    fit = max(_sampson_px2(_skew(t) @ R, x1, x2, K[0, 0]), 0.05**2)
+    fit = max(_sampson_px2(skew(t) @ R, x1, x2, K[0, 0]), 0.05**2)
     return Epipolar(K, len(a), int(n), x1, x2, -R.T @ t, R, par, fit)
 
 
@@ -576,7 +556,7 @@ def _tracks_direction(
     ``geometry``: ``epipolar(a, b, K)`` when already computed."""
     import cv2
 
-    if len(a) < max(15, cfg.min_tracks):
+    if len(a) < max(MIN_GEOMETRY_TRACKS, cfg.min_tracks):
         return None
     g = geometry if geometry is not None and geometry.fits(K, len(a)) else epipolar(a, b, K)
     n = g.n
@@ -612,10 +592,9 @@ def _previous_fits_better(
     camera), each at the rotation that suits it best from the model's
     (``direction_fit_px2``)."""
     n = float(np.linalg.norm(d_prev))
-    if not (np.isfinite(n) and n > 1e-12) or len(a) < 15:
+    if not (np.isfinite(n) and n > 1e-12) or len(a) < MIN_GEOMETRY_TRACKS:
         return False
-    Ki = np.linalg.inv(K)
-    x1, x2 = np.c_[a, np.ones(len(a))] @ Ki.T, np.c_[b, np.ones(len(b))] @ Ki.T
+    x1, x2 = _normalised(a, K), _normalised(b, K)
     fit_prev, fit_model = _fit_directions(x1, x2, np.stack([d_prev / n, d_model]), T_model[:3, :3].T, K[0, 0])
     return bool(fit_prev < fit_model)
 
@@ -705,7 +684,7 @@ def refine_step(
     if (
         cfg.rotation_previous
         and R_prev is not None
-        and len(a) >= 15
+        and len(a) >= MIN_GEOMETRY_TRACKS
         and rotation_parallax_px(a, b, K, R_prev.T) < rotation_parallax_px(a, b, K, T_prev_cur[:3, :3].T)
     ):
         T_prev_cur = T_prev_cur.copy()

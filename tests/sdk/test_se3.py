@@ -8,6 +8,7 @@ from abot_edge.se3 import (
     relative_steps,
     reorthonormalize,
     rot_to_quat_xyzw,
+    skew,
     so3_exp,
     so3_log,
     svd_orthogonalize,
@@ -16,6 +17,19 @@ from abot_edge.se3 import (
 
 def _rand_T(rng):
     return make_T(so3_exp(rng.normal(size=3)), rng.normal(size=3))
+
+
+def test_exp_and_skew_take_a_batch_row_by_row(rng):
+    """``so3_exp`` and ``skew`` of ``[..., 3]``: each row exactly as on its
+    own (tiny angles on the series branch included); ``skew(v) @ x`` is the
+    cross product."""
+    w = np.r_[rng.normal(0, 0.05, (20, 3)), rng.normal(0, 1e-6, (4, 3)), np.zeros((1, 3))].reshape(5, 5, 3)
+    R = so3_exp(w)
+    assert R.shape == (5, 5, 3, 3)
+    assert all(np.array_equal(R[i, j], so3_exp(w[i, j])) for i in range(5) for j in range(5))
+    v, x = rng.normal(size=(7, 3)), rng.normal(size=(7, 3))
+    np.testing.assert_allclose((skew(v) @ x[..., None])[..., 0], np.cross(v, x), atol=1e-12)
+    assert all(np.array_equal(skew(v)[i], skew(v[i])) for i in range(7))
 
 
 def test_inverse_and_exp_log(rng):

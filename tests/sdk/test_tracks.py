@@ -281,7 +281,8 @@ def test_a_direction_is_judged_at_the_rotation_that_suits_it():
     badly (a yaw and a sideways step move distant points alike), at its own
     best rotation within the noise; a sideways direction stays a bad fit
     whatever the rotation (the near points' parallax tells them apart)."""
-    from abot_edge.tracks import _fit_directions, _sampson_px2, _skew, direction_fit_px2
+    from abot_edge.se3 import skew
+    from abot_edge.tracks import _fit_directions, _sampson_px2, direction_fit_px2
 
     rng = np.random.default_rng(3)
     K = np.array([[160.0, 0, 111.5], [0, 160.0, 62.5], [0, 0, 1]])
@@ -296,9 +297,9 @@ def test_a_direction_is_judged_at_the_rotation_that_suits_it():
     R_true = true[:3, :3].T  # X_cur = R X_prev + t
     R_off = so3_exp(np.radians([0.0, 1.5, 0.0])) @ R_true
     fwd, side = np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0])
-    noise = _sampson_px2(_skew(-R_true @ fwd) @ R_true, x1, x2, 160.0)
+    noise = _sampson_px2(skew(-R_true @ fwd) @ R_true, x1, x2, 160.0)
     assert noise < 0.02  # 0.1-px noise: ~0.005 px^2
-    assert _sampson_px2(_skew(-R_off @ fwd) @ R_off, x1, x2, 160.0) > 100 * noise
+    assert _sampson_px2(skew(-R_off @ fwd) @ R_off, x1, x2, 160.0) > 100 * noise
     assert direction_fit_px2(x1, x2, fwd, [R_off], 160.0) < 2 * noise
     assert direction_fit_px2(x1, x2, side, [R_off, R_true], 160.0) > 100 * noise
     # several directions fitted in one batch: each as on its own
