@@ -96,15 +96,22 @@ def check_window_scale(tau_s: float, window: int | None = None) -> float:
 
 
 def track_mode(
-    mode: str | None, scale: int = 1, direction: str = "tracks", window: int | None = None, window_scale: float = 0.0
+    mode: str | None,
+    scale: int = 1,
+    direction: str = "tracks",
+    window: int | None = None,
+    window_scale: float = 0.0,
+    full_view: bool = False,
 ):
     """``--track-refine``, ``--track-scale``, ``--track-direction``,
-    ``--track-window`` and ``--window-scale`` -> the reconstructor's
-    ``track_refine`` (``abot_edge.tracks.track_setting``; None for off)."""
+    ``--track-window``, ``--window-scale`` and ``--track-full-view`` -> the
+    reconstructor's ``track_refine`` (``abot_edge.tracks.track_setting``;
+    None for off)."""
     from abot_edge.tracks import WINDOW_FRAMES, track_setting
 
     window = WINDOW_FRAMES if window is None else check_track_window(window)
-    return track_setting(mode, check_track_scale(scale), direction, window, check_window_scale(window_scale, window))
+    scale, window_scale = check_track_scale(scale), check_window_scale(window_scale, window)
+    return track_setting(mode, scale, direction, window, window_scale, full_view)
 
 
 def step_smooth(v: float | None, default: float | str | None = None) -> float | str | None:

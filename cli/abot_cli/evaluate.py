@@ -60,6 +60,7 @@ def cmd_heldout(args) -> int:
         track_window=check_track_window(args.track_window),
         window_scale=check_window_scale(args.window_scale, args.track_window),
         focal=args.focal,
+        full_view=args.track_full_view,
         step_smooth_s=step_smooth(args.step_smooth),
         camera=_camera(args.camera),
         **({"seed_base": args.seed_base} if args.seed_base is not None else {}),
@@ -88,6 +89,7 @@ def cmd_validate(args) -> int:
         kw["track_window"] = check_track_window(args.track_window)
         kw["window_scale"] = check_window_scale(args.window_scale, kw["track_window"])
         kw["focal"] = args.focal
+        kw["full_view"] = args.track_full_view
         res = validate(args.model, recs, vo=not args.no_vo, progress=progress, **kw)
     except ValueError as e:
         raise AbotEdgeError(f"validate: {e}") from None
@@ -101,6 +103,10 @@ FOCAL_MODE_HELP = (
     "takes it) or the one the model's point map implies (run --focal model)"
 )
 TRACK_DIRECTION_HELP = "the direction the track correction holds each step to (run --track-direction; default tracks)"
+TRACK_FULL_VIEW_HELP = (
+    "the KLT tracks on the camera's whole field of view, not only the window the model sees, where the image "
+    "moved 3 px or more (run --track-full-view; default off)"
+)
 TRACK_SCALE_HELP = "the KLT tracks at up to N times the model input's resolution (run --track-scale; default 1)"
 TRACK_WINDOW_HELP = (
     f"the tracked corners lifted on the depth they triangulate with the frame N before the previous one (run "
@@ -263,6 +269,7 @@ def add_commands(sub) -> None:
         "--track-refine", default=None, choices=(*TRACK_MODES, "off"), help="the SDK's KLT track refinement"
     )
     ho.add_argument("--track-scale", type=int, default=1, metavar="N", help=TRACK_SCALE_HELP)
+    ho.add_argument("--track-full-view", action="store_true", help=TRACK_FULL_VIEW_HELP)
     ho.add_argument("--track-direction", default="tracks", choices=DIRECTIONS, help=TRACK_DIRECTION_HELP)
     ho.add_argument("--track-window", type=int, default=WINDOW_FRAMES, metavar="N", help=TRACK_WINDOW_HELP)
     ho.add_argument("--window-scale", type=float, default=0.0, metavar="S", help=WINDOW_SCALE_HELP + " (default off)")
@@ -358,6 +365,7 @@ def add_commands(sub) -> None:
     )
     va.add_argument("--no-vo", action="store_true", help="skip the classical VO baseline")
     va.add_argument("--track-scale", type=int, default=1, metavar="N", help="in the pipeline, " + TRACK_SCALE_HELP)
+    va.add_argument("--track-full-view", action="store_true", help="in the pipeline, " + TRACK_FULL_VIEW_HELP)
     va.add_argument(
         "--track-direction", default="tracks", choices=DIRECTIONS, help="in the pipeline, " + TRACK_DIRECTION_HELP
     )

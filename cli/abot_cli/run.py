@@ -73,6 +73,7 @@ def run_stream(
     dense_every: int = 1,
     track_refine: str | None = "direction",
     track_scale: int = 1,
+    track_full_view: bool = False,
     track_direction: str = "tracks",
     track_window: int | None = None,
     window_scale: float = 0.0,
@@ -125,7 +126,7 @@ def run_stream(
     load_package(model, verify_checksums=False)  # a bad package is the first error, before the source's
     source = open_source(spec, layout=layout, topic=topic, calibration=calib)
     ahead = lookahead == "on" or (lookahead == "auto" and not getattr(source, "live", False))
-    tracks = track_mode(track_refine, track_scale, track_direction, track_window, window_scale)
+    tracks = track_mode(track_refine, track_scale, track_direction, track_window, window_scale, track_full_view)
     focal_px, focal_from = focal_setting(focal, source)
     rec = StreamingReconstructor(
         model,
@@ -254,6 +255,7 @@ def run_stream(
             "pose_only": pose_only,
             "track_refine": rec.track_cfg.mode if rec.track_cfg is not None else None,
             "track_scale": rec.track_cfg.max_scale if rec.track_cfg is not None else None,
+            "track_full_view": rec.track_cfg.full_view if rec.track_cfg is not None else None,
             "track_direction": rec.track_cfg.direction if rec.track_cfg is not None else None,
             "track_window": rec.track_cfg.window_frames if rec.track_cfg is not None else None,
             "track_fallbacks": rec.stats["track_fallbacks"],
@@ -412,6 +414,7 @@ RUN_OPTIONS = (
     "dense_every",
     "track_refine",
     "track_scale",
+    "track_full_view",
     "track_direction",
     "track_window",
     "window_scale",
@@ -573,6 +576,13 @@ def add_commands(sub) -> None:
         help="track on the camera frame at up to N times the model input's resolution (default 1: the input; "
         "finer tracks stop a still camera dead and helped real handheld footage, not the simulator: "
         "docs/evaluation.md)",
+    )
+    r.add_argument(
+        "--track-full-view",
+        action="store_true",
+        help="track on the camera's whole field of view, not only the window the model sees, where the image "
+        "moved 3 px or more (default off: better on wide baselines and a KITTI-shaped camera, worse on "
+        "TartanAir's consecutive frames: docs/evaluation.md)",
     )
     r.add_argument(
         "--track-direction",

@@ -228,6 +228,7 @@ def evaluate_sequence(
     track_window: int = WINDOW_FRAMES,
     window_scale: float = 0.0,
     focal: str = "camera",
+    full_view: bool = False,
 ) -> dict:
     """One held-out sequence (``fps``: the camera's rate; the published
     table is at 15; ``width``, ``height``, ``fov_deg``: the simulated camera,
@@ -237,7 +238,8 @@ def evaluate_sequence(
     ``track_refine``: the SDK's track refinement mode (None: off) at
     ``track_scale`` (``TrackConfig.max_scale``), ``track_direction``,
     ``track_window`` and ``window_scale`` (``TrackConfig.direction``,
-    ``window_frames``, ``window_scale_tau_s``); ``step_smooth_s``: the SDK's
+    ``window_frames``, ``window_scale_tau_s``; ``full_view``:
+    ``TrackConfig.full_view``); ``step_smooth_s``: the SDK's
     step-length filter (None: off); ``focal``: ``FOCAL_MODES`` ("camera":
     the simulated camera's focal for the SDK, ``focal_px``)."""
     if recon_every:
@@ -254,7 +256,7 @@ def evaluate_sequence(
         pose_only=not recon_every,
         dense_every=max(1, recon_every),
         refiner=refiner,
-        track_refine=track_setting(track_refine, track_scale, track_direction, track_window, window_scale),
+        track_refine=track_setting(track_refine, track_scale, track_direction, track_window, window_scale, full_view),
         step_smooth_s=step_smooth_s,
         focal_px=cam.focal_px if focal == "camera" else None,
     ) as rec:
@@ -332,6 +334,7 @@ def heldout_table(
     track_window: int = WINDOW_FRAMES,
     window_scale: float = 0.0,
     focal: str = "camera",
+    full_view: bool = False,
 ) -> dict:
     """Sequence ``k``'s seed ``s`` is ``seed_base + 100 k + s``; the published
     table is the default ``sequences`` from ``HELDOUT_SEED_BASE``. ``camera``:
@@ -361,6 +364,7 @@ def heldout_table(
                     track_window=track_window,
                     window_scale=window_scale,
                     focal=focal,
+                    full_view=full_view,
                     **({"width": camera[0], "height": camera[1], "fov_deg": camera[2]} if camera else {}),
                 )
             )
@@ -395,6 +399,7 @@ def heldout_table(
         "track_direction": track_direction if track_refine else None,
         "track_window": track_window if track_refine else None,
         "window_scale": window_scale if track_refine else None,
+        "full_view": full_view if track_refine else None,
         "focal": focal,
         "step_smooth_s": step_smooth_s,
         "seed_base": seed_base,

@@ -37,6 +37,7 @@ def _stream(
     track_window: int = WINDOW_FRAMES,
     window_scale: float = 0.0,
     focal_px: float | None = None,
+    full_view: bool = False,
 ) -> tuple[np.ndarray, dict]:
     """The poses ``[N, 4, 4]`` of the model alone or of ``run``'s pipeline,
     and the pipeline's ``TRACK_COUNTS`` (frames the tracks fell back on, were
@@ -44,7 +45,7 @@ def _stream(
     with the gain the window's scale ended on (None: off or never measured);
     empty for the model alone."""
     if pipeline:
-        tracks = track_setting("direction", track_scale, track_direction, track_window, window_scale)
+        tracks = track_setting("direction", track_scale, track_direction, track_window, window_scale, full_view)
         kw = {"track_refine": tracks, "step_smooth_s": "auto", "focal_px": focal_px}
     else:
         kw = {"track_refine": None}
@@ -75,6 +76,7 @@ def validate_recording(
     track_window: int = WINDOW_FRAMES,
     window_scale: float = 0.0,
     focal: str = "camera",
+    full_view: bool = False,
 ) -> dict:
     """One recording ``DIR[@A:B]``: every method's Sim(3) ATE / RPE_t / RPE_r
     (gap 1) and scale, or for a still camera how far each wanders."""
@@ -95,7 +97,7 @@ def validate_recording(
     t = seq.t_ns[idx] * 1e-9
     T_gt = seq.poses[idx]
     est = {"model": _stream(model_dir, imgs, t, False)[0]}
-    kw = {"track_window": track_window, "window_scale": window_scale}
+    kw = {"track_window": track_window, "window_scale": window_scale, "full_view": full_view}
     kw["focal_px"] = seq.focal_px if check_focal_mode(focal) == "camera" else None
     est["pipeline"], counts = _stream(model_dir, imgs, t, True, track_scale, track_direction, **kw)
     est["constant_velocity"] = constant_velocity(T_gt)
@@ -138,14 +140,16 @@ def validate(
     track_window: int = WINDOW_FRAMES,
     window_scale: float = 0.0,
     focal: str = "camera",
+    full_view: bool = False,
 ) -> dict:
     """Every ``(name, spec)`` recording; ``targets`` says which of the
     project's bars each moving recording meets. ``track_scale``,
-    ``track_direction``, ``track_window``, ``window_scale``: the pipeline's
-    ``TrackConfig.max_scale``, ``direction``, ``window_frames`` and
-    ``window_scale_tau_s``."""
+    ``track_direction``, ``track_window``, ``window_scale``, ``full_view``:
+    the pipeline's ``TrackConfig.max_scale``, ``direction``,
+    ``window_frames``, ``window_scale_tau_s`` and ``full_view``."""
     rows = []
     kw = {"track_window": track_window, "window_scale": window_scale, "focal": check_focal_mode(focal)}
+    kw["full_view"] = full_view
     for name, spec in recordings:
         rows.append(validate_recording(model_dir, spec, name, vo, track_scale, track_direction, **kw))
         if progress is not None:
@@ -157,6 +161,7 @@ def validate(
         "track_window": track_window,
         "window_scale": window_scale,
         "focal": focal,
+        "full_view": full_view,
         "recordings": rows,
         "targets": targets(rows),
     }

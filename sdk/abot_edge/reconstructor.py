@@ -27,12 +27,14 @@ from .source import Frame
 from .stepfilter import DEFAULT_TAU_S, StepLengthFilter
 from .tracks import (
     TrackConfig,
+    TrackImage,
     epipolar,
     klt_back,
     klt_tracks,
     off_axis_deg,
     refine_step,
     to_gray_u8,
+    track_image,
     track_pinhole,
 )
 
@@ -319,10 +321,10 @@ class StreamingReconstructor:
             "track_direction_from_tracks": 0,
             "track_window_depth": 0,
         }
-        self._track_prev: tuple[np.ndarray, np.ndarray, float] | None = None  # gray, depth, focal of frame n-1
+        self._track_prev: tuple[TrackImage, np.ndarray, float] | None = None  # track image, depth, focal of frame n-1
         # the chain's last step (TrackConfig.rotation_previous, direction_previous)
         self._step_prev: np.ndarray | None = None
-        self._gray_prev: np.ndarray | None = None  # the last admitted frame's track image
+        self._gray_prev: TrackImage | None = None  # the last admitted frame's track image
         # the window depth (TrackConfig.window_frames = K): the track images of
         # the last admitted frames (K + 2: one may be a frame read ahead and
         # dropped) and the chain's poses of the last K + 1 processed ones
@@ -431,17 +433,20 @@ class StreamingReconstructor:
         float32 (raises ``InputError``; never touches the stream state)."""
         return self._prepare(image)[0]
 
-    def _prepare(self, image) -> tuple[np.ndarray, np.ndarray | None]:
-        """The model input and the grey image the tracks run on (the same
-        window of the frame at ``TrackConfig.scale_for`` times the input's
-        size; ``None`` without track refinement)."""
+    def _prepare(self, image) -> tuple[np.ndarray, TrackImage | None]:
+        """The model input and the grey image the tracks run on
+        (``tracks.track_image``: the frame at ``TrackConfig.scale_for`` times
+        the input's size, its whole field of view or the input's window;
+        ``None`` without track refinement)."""
         rgb = to_rgb_float(image, self.color)
         fit = self.package.input_fit
         frame = fit_to(rgb, self.H, self.W, fit)
         if self.track_cfg is None:
             return frame, None
-        k = self.track_cfg.scale_for(rgb.shape[0], rgb.shape[1], self.H, self.W)
-        return frame, to_gray_u8(frame if k == 1 else fit_to(rgb, k * self.H, k * self.W, fit))
+        cfg = self.track_cfg
+        if not cfg.full_view and cfg.scale_for(rgb.shape[0], rgb.shape[1], self.H, self.W) == 1:
+            return frame, TrackImage(to_gray_u8(frame))  # the input itself: no second resize
+        return frame, track_image(rgb, self.H, self.W, fit, cfg)
 
     def step(self, image, timestamp: float | None = None, dense: bool | None = None) -> FrameResult:
         """Process one frame. Bad input raises ``InputError`` and leaves the
@@ -603,17 +608,16 @@ class StreamingReconstructor:
         matrix's future or None)`` for ``_submit_back``."""
         klt = None
         if gray is not None and self._gray_prev is not None:
-            k = gray.shape[0] // self.H
             K = self.track_cfg.window_frames
             old = self._gray_back[-(K + 1)] if K and len(self._gray_back) >= K + 1 else None
-            fwd = self._track_pool.submit(klt_tracks, self._gray_prev, gray, self.track_cfg, k)
+            fwd = self._track_pool.submit(klt_tracks, self._gray_prev, gray, self.track_cfg)
             geo = None
             prev = self._track_prev
             f = focal if focal is not None else (prev[2] if prev is not None and not self._streaming else None)
             if self.track_cfg.direction == "tracks" and f is not None:
                 pin = track_pinhole(f, self.H, self.W)
                 geo = self._track_pool.submit(lambda: epipolar(*fwd.result(), pin))
-            klt = (fwd, self._gray_prev, old, k, geo)
+            klt = (fwd, self._gray_prev, old, geo)
         self._gray_prev = gray
         if gray is not None and self._gray_back.maxlen:
             self._gray_back.append(gray)
@@ -629,14 +633,14 @@ class StreamingReconstructor:
         matrix's future or None)``."""
         if klt is None:
             return None
-        fwd, g_prev, old, k, geo = klt
+        fwd, g_prev, old, geo = klt
         if old is None or len(self._pose_back) < self._pose_back.maxlen:
             return fwd, None, None, geo
         T_op = inv_T(self._pose_back[0]) @ self._pose_back[-1]
         if off_axis_deg(T_op[:3, 3]) < self.track_cfg.window_min_angle_deg:
             return fwd, None, None, geo
         cfg = self.track_cfg
-        back = self._track_pool.submit(lambda: klt_back(g_prev, old, fwd.result()[0], cfg, k))
+        back = self._track_pool.submit(lambda: klt_back(g_prev, old, fwd.result()[0], cfg))
         return fwd, back, T_op, geo
 
     def _encode(self, frame: np.ndarray, slot: int, first: bool) -> float:

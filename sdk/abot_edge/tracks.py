@@ -169,6 +169,18 @@ class TrackConfig:
     ``window_min_points`` corners hold it and the motion between the two
     frames is at least ``window_min_angle_deg`` off the optical axis.
 
+    ``full_view`` (off by default): the tracks run on the camera's whole
+    field of view, not only on the window of it the model sees (a 4:3
+    camera's top and bottom eighths, 46% of a KITTI frame's width); where
+    the tracks inside the window moved at least ``full_view_min_px``
+    (median; a wide baseline, a fast camera) those outside it join the
+    essential matrix, the rotation and direction tests and the solve, at the
+    median depth of those inside and the same ``depth_rel`` (the solve hardly
+    uses depth), but not the anchor, the window depth or the parallax check,
+    which need the model's depth. Better on wide baselines and the
+    KITTI-shaped camera, worse on TartanAir's consecutive frames
+    (docs/evaluation.md, "The camera's whole field of view").
+
     ``window_scale_tau_s`` (0: off, the default): metres for the step length
     from the model's depth. Where the solve lifts the corners on the window
     depth (the same gate: sideways motion only), the median ratio of the
@@ -212,6 +224,8 @@ class TrackConfig:
     rotation_previous: bool = True
     direction_homography_max: float = 0.0
     max_scale: int = 1
+    full_view: bool = False
+    full_view_min_px: float = 3.0
     window_frames: int = WINDOW_FRAMES
     window_sigma_px: float = 0.5
     window_depth_rel_max: float = 0.3
@@ -241,6 +255,8 @@ class TrackConfig:
             raise ValueError(
                 f"direction_min_inliers={self.direction_min_inliers!r} must be a share of the tracks in [0, 1]"
             )
+        if not (np.isfinite(self.full_view_min_px) and self.full_view_min_px >= 0):
+            raise ValueError(f"full_view_min_px={self.full_view_min_px!r} must be pixels >= 0")
         if not (0 <= self.direction_homography_max):
             raise ValueError(f"direction_homography_max={self.direction_homography_max!r} must be >= 0 (0: off)")
 
@@ -260,18 +276,26 @@ def track_setting(
     direction: str = "tracks",
     window: int = WINDOW_FRAMES,
     window_scale: float = 0.0,
+    full_view: bool = False,
 ) -> str | TrackConfig | None:
     """The reconstructor's ``track_refine`` for a mode (None / "off": no
     tracks), a track resolution (``TrackConfig.max_scale``), the prior's
     direction (``TrackConfig.direction``), the window depth's reach
     (``TrackConfig.window_frames``, 0: off) and the time constant of the
-    step length's gain from it (``TrackConfig.window_scale_tau_s``, 0: off)."""
+    step length's gain from it (``TrackConfig.window_scale_tau_s``, 0: off)
+    and whether the tracks see the camera's whole view
+    (``TrackConfig.full_view``)."""
     if mode in (None, "off"):
         return None
-    if (max_scale, direction, window, window_scale) == (1, "tracks", WINDOW_FRAMES, 0.0):
+    if (max_scale, direction, window, window_scale, full_view) == (1, "tracks", WINDOW_FRAMES, 0.0, False):
         return mode
     return TrackConfig(
-        mode, max_scale=max_scale, direction=direction, window_frames=window, window_scale_tau_s=float(window_scale)
+        mode,
+        max_scale=max_scale,
+        direction=direction,
+        window_frames=window,
+        window_scale_tau_s=float(window_scale),
+        full_view=bool(full_view),
     )
 
 
@@ -280,6 +304,47 @@ def to_gray_u8(frame: np.ndarray) -> np.ndarray:
     import cv2
 
     return cv2.cvtColor(np.clip(frame * 255.0 + 0.5, 0, 255).astype(np.uint8), cv2.COLOR_RGB2GRAY)
+
+
+@dataclass(frozen=True)
+class TrackImage:
+    """The grey image the tracks run on: the camera frame at ``scale``
+    times the model input's resolution, with the input's window at
+    ``origin`` (x, y, in its pixels; 0 where it is that window alone, not
+    ``TrackConfig.full_view``)."""
+
+    gray: np.ndarray
+    scale: int = 1
+    origin: tuple[int, int] = (0, 0)
+
+
+def track_image(rgb: np.ndarray, H: int, W: int, fit: str, cfg: TrackConfig) -> TrackImage:
+    """The ``TrackImage`` of a float RGB camera frame for an ``H x W`` model
+    input fitted by ``fit`` (``preprocess.fit_to``): at ``cfg.scale_for``
+    times the input, the whole frame where ``cfg.full_view``, else the
+    input's window."""
+    import cv2
+
+    from .preprocess import fit_geometry, fit_to
+
+    k = cfg.scale_for(rgb.shape[0], rgb.shape[1], H, W)
+    if not cfg.full_view:
+        return TrackImage(to_gray_u8(fit_to(rgb, k * H, k * W, fit)), k)
+    _, new_h, new_w, x0, y0 = fit_geometry(rgb.shape[0], rgb.shape[1], k * H, k * W, fit)
+    if (new_h, new_w) != rgb.shape[:2]:  # the same resize fit_to makes
+        interp = cv2.INTER_AREA if new_w < rgb.shape[1] else cv2.INTER_LINEAR
+        rgb = cv2.resize(rgb, (new_w, new_h), interpolation=interp)
+    return TrackImage(to_gray_u8(rgb), k, (x0, y0))
+
+
+def _same_geometry(x, y) -> bool:
+    """Two ``TrackImage``s of one size, scale and window."""
+    return (
+        isinstance(x, TrackImage)
+        and isinstance(y, TrackImage)
+        and x.gray.shape == y.gray.shape
+        and (x.scale, tuple(x.origin)) == (y.scale, tuple(y.origin))
+    )
 
 
 def _lk_both_ways(g0: np.ndarray, g1: np.ndarray, p0: np.ndarray, cfg: TrackConfig, scale: int):
@@ -301,15 +366,20 @@ def _lk(g0: np.ndarray, g1: np.ndarray, p0: np.ndarray, cfg: TrackConfig, scale:
     return p1.reshape(-1, 2), st.ravel() == 1
 
 
-def _to_input(p: np.ndarray, scale: int) -> np.ndarray:
-    """Pixels of the image at ``scale`` times the model input -> the input's
-    (pixel centres: model pixel i is at i, so u = (u_s + 0.5) / s - 0.5)."""
-    p = p.astype(np.float64)
+def _to_input(p: np.ndarray, scale: int, origin: tuple[int, int] = (0, 0)) -> np.ndarray:
+    """Pixels of the image at ``scale`` times the model input, whose window
+    is at ``origin`` in it -> the input's (pixel centres: model pixel i is at
+    i, so u = (u_s - x0 + 0.5) / s - 0.5)."""
+    p = p.astype(np.float64) - np.asarray(origin, np.float64)
     return p if scale == 1 else (p + 0.5) / scale - 0.5
 
 
 def klt_tracks(
-    gray_prev: np.ndarray, gray_cur: np.ndarray, cfg: TrackConfig, scale: int = 1
+    gray_prev: np.ndarray | TrackImage,
+    gray_cur: np.ndarray | TrackImage,
+    cfg: TrackConfig,
+    scale: int = 1,
+    origin: tuple[int, int] = (0, 0),
 ) -> tuple[np.ndarray, np.ndarray]:
     """Corners of ``gray_prev`` and where they went in ``gray_cur``: two
     ``[N, 2]`` float64 arrays in OpenCV pixel coordinates (pixel i's centre at
@@ -317,10 +387,17 @@ def klt_tracks(
     ``scale``: the images are the model input at ``scale`` times its size
     (``TrackConfig.scale_for``): the corner spacing, the window and
     ``fb_px`` scale with them, and the tracks come back in the model input's
-    pixels. Two images of different sizes give no tracks."""
+    pixels; ``origin``: where the input's window is in the images (tracks
+    outside it come back outside ``[0, W) x [0, H)``). Two ``TrackImage``s
+    bring their own scale and origin. Two images of different sizes give no
+    tracks."""
     import cv2
 
     empty = np.zeros((0, 2))
+    if isinstance(gray_prev, TrackImage) or isinstance(gray_cur, TrackImage):
+        if not _same_geometry(gray_prev, gray_cur):
+            return empty, empty
+        gray_prev, gray_cur, scale, origin = gray_prev.gray, gray_cur.gray, gray_cur.scale, gray_cur.origin
     if gray_prev.shape != gray_cur.shape:
         return empty, empty
     p0 = cv2.goodFeaturesToTrack(gray_prev, cfg.max_corners, cfg.quality, cfg.min_distance_px * scale)
@@ -329,11 +406,16 @@ def klt_tracks(
     if p0 is None:
         return empty, empty
     p1, ok = _lk_both_ways(gray_prev, gray_cur, p0, cfg, scale)
-    return _to_input(p0.reshape(-1, 2)[ok], scale), _to_input(p1[ok], scale)
+    return _to_input(p0.reshape(-1, 2)[ok], scale, origin), _to_input(p1[ok], scale, origin)
 
 
 def klt_back(
-    gray_prev: np.ndarray, gray_old: np.ndarray, a: np.ndarray, cfg: TrackConfig, scale: int = 1
+    gray_prev: np.ndarray | TrackImage,
+    gray_old: np.ndarray | TrackImage,
+    a: np.ndarray,
+    cfg: TrackConfig,
+    scale: int = 1,
+    origin: tuple[int, int] = (0, 0),
 ) -> tuple[np.ndarray, np.ndarray]:
     """The corners ``a`` (``klt_tracks``' starts, the model input's pixels)
     tracked from ``gray_prev`` back into an older frame ``gray_old``: where
@@ -341,12 +423,17 @@ def klt_back(
     where the sizes differ). One way only: the triangulation judges them
     (``window_depth``: its residual, the ratio to the model's depth), and the
     way back would double the cost (5 ms for 350 corners at 224x126) for no
-    gain (7-Scenes 800-999: 0.049 / 0.0083 with it, 0.045 / 0.0082 without)."""
+    gain (7-Scenes 800-999: 0.049 / 0.0083 with it, 0.045 / 0.0082 without).
+    ``scale``, ``origin``: as ``klt_tracks``'."""
+    if isinstance(gray_prev, TrackImage) or isinstance(gray_old, TrackImage):
+        if not _same_geometry(gray_prev, gray_old):
+            return np.zeros((len(a), 2)), np.zeros(len(a), bool)
+        gray_prev, gray_old, scale, origin = gray_prev.gray, gray_old.gray, gray_prev.scale, gray_prev.origin
     if gray_old.shape != gray_prev.shape or not len(a):
         return np.zeros((len(a), 2)), np.zeros(len(a), bool)
-    p0 = (a * scale + 0.5 * (scale - 1)).astype(np.float32).reshape(-1, 1, 2)
+    p0 = (a * scale + 0.5 * (scale - 1) + np.asarray(origin)).astype(np.float32).reshape(-1, 1, 2)
     p1, ok = _lk(gray_prev, gray_old, p0, cfg, scale)
-    return _to_input(p1, scale), ok
+    return _to_input(p1, scale, origin), ok
 
 
 def off_axis_deg(t: np.ndarray) -> float:
@@ -629,6 +716,13 @@ def _pnp_anchor(X: np.ndarray, b: np.ndarray, K: np.ndarray, px: float) -> tuple
     return (x, int(len(inl))) if ok and np.isfinite(x).all() else (np.zeros(6), 0)
 
 
+def _inside(a: np.ndarray, H: int, W: int) -> np.ndarray:
+    """Which track starts ``a`` lie on the ``H x W`` model input (its pixels
+    reach half a pixel beyond their centres), not outside it in the rest of
+    the camera's view (``TrackConfig.full_view``)."""
+    return (a[:, 0] >= -0.5) & (a[:, 0] <= W - 0.5) & (a[:, 1] >= -0.5) & (a[:, 1] <= H - 0.5)
+
+
 def track_pinhole(focal_px: float, H: int, W: int) -> np.ndarray:
     """The pinhole ``refine_step`` works at: ``focal_px``, the principal
     point at the centre of the ``H x W`` input."""
@@ -675,6 +769,13 @@ def refine_step(
     if not (np.isfinite(focal_px) and focal_px > 0):
         return T_prev_cur, info
     a, b = klt_tracks(gray_prev, gray_cur, cfg) if tracks is None else tracks
+    inside = _inside(a, *depth_prev.shape)
+    if not inside.all() and (
+        not inside.any() or np.median(np.linalg.norm(b[inside] - a[inside], axis=1)) < cfg.full_view_min_px
+    ):  # TrackConfig.full_view: the tracks outside the model's window only where the image moved enough
+        a, b = a[inside], b[inside]
+        if window is not None:
+            window = (window[0][inside], window[1][inside], window[2])
     info["tracks"] = len(a)
     if len(a) < cfg.min_tracks:
         return T_prev_cur, info
@@ -711,15 +812,20 @@ def refine_step(
         a[:, 1:].astype(np.float32),
         cv2.INTER_LINEAR,
     ).ravel()
+    inside = _inside(a, H, W)  # the model's depth is known inside its window only
     rel = np.full(len(z), cfg.depth_rel)
     if window is not None and off_axis_deg(window[2][:3, 3]) >= cfg.window_min_angle_deg:
         z_w, rel_w, good, w_scale = window_depth(a, *window, K, z, cfg)
+        good &= inside
         if good.sum() >= cfg.window_min_points:
             z, rel = np.where(good, z_w, z), np.where(good, rel_w, rel)
             info["window_points"] = int(good.sum())
             info["window_scale"] = w_scale  # the step filter's to use (TrackConfig.window_scale_tau_s)
-    ok = np.isfinite(z) & (z > 1e-3)
-    a, b, z, rel = a[ok], b[ok], z[ok].astype(np.float64), rel[ok]
+    ok = np.isfinite(z) & (z > 1e-3) & inside
+    if (~inside).any() and ok.any():  # outside: the median depth inside, as uncertain as any model depth
+        z = np.where(inside, z, np.median(z[ok]))
+        ok |= ~inside
+    a, b, z, rel, inside = a[ok], b[ok], z[ok].astype(np.float64), rel[ok], inside[ok]
     if len(a) < cfg.min_tracks:
         return T_model, _model_kept(info)
     X = np.stack([(a[:, 0] - cx) / focal_px * z, (a[:, 1] - cy) / focal_px * z, z], 1)  # [N, 3] previous camera
@@ -751,9 +857,10 @@ def refine_step(
     # agreement in plain pixels: the depth-discounted residual forgives a
     # wrong rotation along the epipolar lines, where depth_rel 8 explains
     # almost any shift
-    agree = int((((uv - b) ** 2).sum(1) < (4 * cfg.gate * cfg.sigma_px) ** 2).sum())
-    if cfg.anchor_below > 0 and agree < cfg.anchor_below * len(a):
-        x_pnp, n_pnp = _pnp_anchor(X, b, K, cfg.anchor_px)
+    # (inside the model's window only: outside, the depth is a guess)
+    agree = int(((((uv - b) ** 2).sum(1) < (4 * cfg.gate * cfg.sigma_px) ** 2) & inside).sum())
+    if cfg.anchor_below > 0 and agree < cfg.anchor_below * inside.sum():
+        x_pnp, n_pnp = _pnp_anchor(X[inside], b[inside], K, cfg.anchor_px)
         if n_pnp >= max(cfg.min_tracks, 1.5 * agree):
             if cfg.mode != "full":  # the tracks' direction at the model's step length
                 n = np.linalg.norm(x_pnp[3:])
@@ -799,10 +906,10 @@ def refine_step(
     elif cfg.mode == "direction":
         n = np.linalg.norm(out[:3, 3])
         out[:3, 3] = out[:3, 3] / n * step if n > 1e-12 else T_prev_cur[:3, 3]
-    if cfg.mode != "full" and cfg.parallax_ratio > 0:
+    if cfg.mode != "full" and cfg.parallax_ratio > 0 and (keep & inside).any():
         # parallax: the tracks' motion beyond the refined rotation (depth-free),
         # observed and as the model's translation would make it on its depth
-        k = keep
+        k = keep & inside
         uv_rot = cv2.projectPoints(X[k], x[:3], np.zeros(3), K, None)[0].reshape(-1, 2)
         uv_step = cv2.projectPoints(X[k], x[:3], x_m[3:], K, None)[0].reshape(-1, 2)
         p_obs = float(np.median(np.linalg.norm(b[k] - uv_rot, axis=1)))

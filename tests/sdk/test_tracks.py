@@ -567,14 +567,15 @@ def test_tracks_at_the_cameras_resolution_follow_the_same_frames_and_survive_a_s
         for k, im in enumerate(imgs):
             before, step_prev = rec._track_prev, rec._step_prev
             r = rec.step(im)
-            assert rec._track_prev[0].shape == (378, 672)
+            assert rec._track_prev[0].gray.shape == (378, 672) and rec._track_prev[0].scale == 3
             if k == 0:
                 continue
             g_prev, z_prev, f_prev = before
             g_cur = to_gray_u8(fit_to(im.astype(np.float32) / 255, 378, 672, rec.package.input_fit))
-            tracks = klt_tracks(g_prev, g_cur, cfg, 3)
+            assert np.array_equal(rec._track_prev[0].gray, g_cur)  # 16:9: the whole view is the input's
+            tracks = klt_tracks(g_prev.gray, g_cur, cfg, 3)
             want, info = refine_step(
-                g_prev, g_cur, z_prev, f_prev, r.tracks["T_model"], cfg, tracks, **_previous(step_prev)
+                g_prev.gray, g_cur, z_prev, f_prev, r.tracks["T_model"], cfg, tracks, **_previous(step_prev)
             )
             assert np.array_equal(r.T_prev_cur, want) and info["used"] == r.tracks["used"] > 50
             assert r.tracks["tracks"] == len(tracks[0])
@@ -582,7 +583,7 @@ def test_tracks_at_the_cameras_resolution_follow_the_same_frames_and_survive_a_s
         small = [cv2.resize(im, (224, 126), interpolation=cv2.INTER_AREA) for im in imgs[:2]]
         r = rec.step(small[0])
         assert r.tracks["used"] == 0 and rec.stats["track_fallbacks"] == fallbacks + 1
-        assert rec._track_prev[0].shape == (126, 224)  # 224x126 is the input's own size
+        assert rec._track_prev[0].gray.shape == (126, 224)  # 224x126 is the input's own size
         assert rec.step(small[1]).tracks["used"] > 50
 
 
@@ -728,3 +729,80 @@ def test_each_frame_keeps_its_own_fitted_focal_through_a_size_change_and_set_foc
             rec.set_focal(-1.0)
     assert all(r.tracks["focal_px"] != pytest.approx(fitted(252, 448), rel=1e-3) for r in out[1:3])
     assert [r.tracks["focal_px"] for r in out[4:]] == pytest.approx([fitted(252, 448)] * 2, rel=1e-12)
+
+
+def test_the_whole_field_of_view_brings_the_tracks_outside_the_models_window():
+    """``TrackConfig.full_view`` on a 4:3 camera (320x240 -> the 224x126
+    input crops 21 rows off the top and the bottom at 224x168): the track
+    image is the whole resized frame with the input's window at (0, 21), the
+    same pixels inside it; tracks come back in the input's pixels, some above
+    and below it; where the image moved >= ``full_view_min_px`` they join
+    the solve (more tracks used, the rotation within 0.3 deg of the truth),
+    below it they are left out (the tracks inside alone); off, the track
+    image is the input's window itself."""
+    from abot_edge.preprocess import fit_depth, fit_to
+    from abot_edge.tracks import TrackImage, track_image
+
+    cam = SimCamera("room", "handheld", n_frames=8, width=320, height=240, seed=31, fov_deg=60)
+    f0, f1 = cam.frame_with_gt(2), cam.frame_with_gt(5)  # a wide baseline: three frames apart
+    rgb = [x["image"].astype(np.float32) / 255 for x in (f0, f1)]
+    on, off = TrackConfig(full_view=True), TrackConfig()
+    t0, t1 = (track_image(x, 126, 224, "cover", on) for x in rgb)
+    assert t0.gray.shape == (168, 224) and t0.origin == (0, 21) and t0.scale == 1
+    crop = to_gray_u8(fit_to(rgb[0], 126, 224, "cover"))
+    assert np.array_equal(t0.gray[21:147], crop)
+    assert np.array_equal(track_image(rgb[0], 126, 224, "cover", off).gray, crop)
+    a, b = klt_tracks(t0, t1, on)
+    out = (a[:, 1] < -0.5) | (a[:, 1] > 125.5)
+    assert out.sum() >= 20 and (~out).sum() >= 20 and a[:, 0].min() >= 0 and a[:, 0].max() <= 223
+    a_in, _ = klt_tracks(t0.gray[21:147], t1.gray[21:147], on)
+    assert len(a_in) < len(a)
+    # a TrackImage of another window gives no tracks, not wrong ones
+    assert len(klt_tracks(t0, TrackImage(t1.gray[21:147]), on)[0]) == 0
+
+    depth = fit_depth(f0["depth"], 126, 224, "cover")
+    K = cam.K * (224 / 320)
+    T_true = inv_T(f0["T_world_cam"]) @ f1["T_world_cam"]
+    T_model = make_T(T_true[:3, :3] @ so3_exp(np.radians([0.5, -0.8, 0.3])), T_true[:3, 3])
+    moved = float(np.median(np.linalg.norm(b - a, axis=1)))
+    assert moved > 3.0
+    T_on, i_on = refine_step(t0, t1, depth, K[0, 0], T_model, on, (a, b))
+    T_off, i_off = refine_step(t0, t1, depth, K[0, 0], T_model, on, klt_tracks(t0.gray[21:147], t1.gray[21:147], on))
+    assert i_on["tracks"] == len(a) and i_on["used"] > i_off["used"]
+    assert rot_deg(T_true[:3, :3].T @ T_on[:3, :3]) < 0.3
+    _, i_still = refine_step(t0, t1, depth, K[0, 0], T_model, replace(on, full_view_min_px=moved + 1), (a, b))
+    assert i_still["tracks"] == (~out).sum()
+    with pytest.raises(ValueError, match="full_view_min_px"):
+        TrackConfig(full_view_min_px=-1.0)
+
+
+def test_the_reconstructor_tracks_the_whole_view_and_steps_as_refine_step():
+    """A 4:3 stream with ``full_view``: the reconstructor keeps each frame's
+    whole-view track image and its steps are ``refine_step`` on the tracks
+    between them (the shipped package)."""
+    from abot_edge.tracks import track_image
+
+    cam = SimCamera("room", "handheld", n_frames=4, width=320, height=240, seed=32, fov_deg=60)
+    cfg = TrackConfig(mode="direction", full_view=True)
+    imgs = [f.image for f in cam]
+    with StreamingReconstructor(DEFAULT, track_refine=cfg, focal_px=cam.K[0, 0]) as rec:
+        for k, im in enumerate(imgs):
+            before, step_prev = rec._track_prev, rec._step_prev
+            r = rec.step(im)
+            assert rec._track_prev[0].gray.shape == (168, 224) and rec._track_prev[0].origin == (0, 21)
+            if k == 0:
+                continue
+            g_prev, z_prev, f_prev = before
+            g_cur = track_image(im.astype(np.float32) / 255, 126, 224, rec.package.input_fit, cfg)
+            want, _ = refine_step(
+                g_prev,
+                g_cur,
+                z_prev,
+                f_prev,
+                r.tracks["T_model"],
+                cfg,
+                klt_tracks(g_prev, g_cur, cfg),
+                **_previous(step_prev),
+            )
+            # to 1e-6: the essential matrix's RANSAC ran on the tracks' thread, with that thread's random state
+            assert np.abs(r.T_prev_cur - want).max() < 1e-6 and r.tracks["tracks"] > 0
