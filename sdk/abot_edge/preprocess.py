@@ -111,14 +111,22 @@ def _window(img: np.ndarray, H: int, W: int, x0: int, y0: int, fill) -> np.ndarr
     return out
 
 
+def fit_resize(img: np.ndarray, H: int, W: int, fit: str = "cover") -> tuple[np.ndarray, int, int]:
+    """The resize step of ``fit_to`` alone: the whole frame at the scale the
+    ``H x W`` input takes it, and where the input's window is in it
+    ``(x0, y0)`` (negative: the input pads)."""
+    h, w = img.shape[:2]
+    _, new_h, new_w, x0, y0 = fit_geometry(h, w, H, W, fit)
+    if (new_h, new_w) != (h, w):
+        interp = cv2.INTER_AREA if new_w < w else cv2.INTER_LINEAR
+        img = cv2.resize(img, (new_w, new_h), interpolation=interp)
+    return img, x0, y0
+
+
 def fit_to(img: np.ndarray, H: int, W: int, fit: str = "width") -> np.ndarray:
     """``[h, w, 3]`` -> ``[H, W, 3]`` float32 the way ``fit`` says (``FITS``)."""
     if fit == "cover":
-        h, w = img.shape[:2]
-        _, new_h, new_w, x0, y0 = fit_geometry(h, w, H, W, fit)
-        if (new_h, new_w) != (h, w):
-            interp = cv2.INTER_AREA if new_w < w else cv2.INTER_LINEAR
-            img = cv2.resize(img, (new_w, new_h), interpolation=interp)
+        img, x0, y0 = fit_resize(img, H, W, fit)
         return _window(img, H, W, x0, y0, 0).astype(np.float32, copy=False)
     if fit != "width":
         raise ValueError(f"unknown {fit=}; one of {FITS}")

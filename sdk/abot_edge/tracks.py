@@ -323,18 +323,13 @@ def track_image(rgb: np.ndarray, H: int, W: int, fit: str, cfg: TrackConfig) -> 
     input fitted by ``fit`` (``preprocess.fit_to``): at ``cfg.scale_for``
     times the input, the whole frame where ``cfg.full_view``, else the
     input's window."""
-    import cv2
-
-    from .preprocess import fit_geometry, fit_to
+    from .preprocess import fit_resize, fit_to
 
     k = cfg.scale_for(rgb.shape[0], rgb.shape[1], H, W)
     if not cfg.full_view:
         return TrackImage(to_gray_u8(fit_to(rgb, k * H, k * W, fit)), k)
-    _, new_h, new_w, x0, y0 = fit_geometry(rgb.shape[0], rgb.shape[1], k * H, k * W, fit)
-    if (new_h, new_w) != rgb.shape[:2]:  # the same resize fit_to makes
-        interp = cv2.INTER_AREA if new_w < rgb.shape[1] else cv2.INTER_LINEAR
-        rgb = cv2.resize(rgb, (new_w, new_h), interpolation=interp)
-    return TrackImage(to_gray_u8(rgb), k, (x0, y0))
+    whole, x0, y0 = fit_resize(rgb, k * H, k * W, fit)
+    return TrackImage(to_gray_u8(whole), k, (x0, y0))
 
 
 def _same_geometry(x, y) -> bool:
@@ -769,13 +764,14 @@ def refine_step(
     if not (np.isfinite(focal_px) and focal_px > 0):
         return T_prev_cur, info
     a, b = klt_tracks(gray_prev, gray_cur, cfg) if tracks is None else tracks
-    inside = _inside(a, *depth_prev.shape)
+    inside = _inside(a, H, W)
     if not inside.all() and (
         not inside.any() or np.median(np.linalg.norm(b[inside] - a[inside], axis=1)) < cfg.full_view_min_px
     ):  # TrackConfig.full_view: the tracks outside the model's window only where the image moved enough
         a, b = a[inside], b[inside]
         if window is not None:
             window = (window[0][inside], window[1][inside], window[2])
+        inside = inside[inside]
     info["tracks"] = len(a)
     if len(a) < cfg.min_tracks:
         return T_prev_cur, info
@@ -812,7 +808,7 @@ def refine_step(
         a[:, 1:].astype(np.float32),
         cv2.INTER_LINEAR,
     ).ravel()
-    inside = _inside(a, H, W)  # the model's depth is known inside its window only
+    # (inside: the model's depth is known inside its window only)
     rel = np.full(len(z), cfg.depth_rel)
     if window is not None and off_axis_deg(window[2][:3, 3]) >= cfg.window_min_angle_deg:
         z_w, rel_w, good, w_scale = window_depth(a, *window, K, z, cfg)
