@@ -43,7 +43,11 @@ solve near the model (0.5-1.4 deg left of a 6-deg error). Where fewer than
 ``anchor_below`` of the tracks agree with the model's pose, a PnP-RANSAC fit
 of the tracks on the model's depth becomes the pose the solve starts from
 and the prior's centre (the model's step length kept, except in ``full``)
-when it explains clearly more tracks.
+when it explains clearly more tracks and its rotation explains the tracks
+without depth at least as well as the start's (``anchor_epipolar``): on
+real footage the model's depth can be wrong enough for PnP to find a
+rotation 12-19 deg off on a third of the tracks (TartanAir's every second
+frame), which the previous step's rotation then carried for several frames.
 
 The model's step direction is a prior, not a measurement, on real handheld
 and fast footage (it points forward; docs/training_log.md), and a wrong
@@ -134,7 +138,10 @@ class TrackConfig:
     sigma_px``) of where the model's pose puts them, PnP-RANSAC on
     them (``anchor_px`` reprojection threshold) replaces the model's pose as
     the solve's start and the prior's centre when its inliers are at least
-    ``min_tracks`` and 1.5x the tracks the model's pose kept; 0 turns it off.
+    ``min_tracks`` and 1.5x the tracks the model's pose kept and, with
+    ``anchor_epipolar`` (on by default), its rotation's epipolar fit to the
+    tracks (``rotation_fit_px2``: the direction that suits it best, no
+    depth) is no worse than the start's; 0 turns it off.
 
     ``direction``: the direction the prior holds the translation to:
     ``"tracks"`` (the default; see the module docstring) the tracks'
@@ -216,6 +223,7 @@ class TrackConfig:
     still_px: float = 0.1
     anchor_below: float = 0.5
     anchor_px: float = 2.0
+    anchor_epipolar: bool = True
     direction: str = "tracks"
     direction_parallax_px: float = 1.5
     direction_min_deg: float = 30.0
@@ -564,6 +572,43 @@ def _fit_directions(
     return np.minimum(start, med(res(W)[:, 0]))
 
 
+def rotation_fit_px2(x1: np.ndarray, x2: np.ndarray, R: np.ndarray, f: float, samples: int = 64) -> float:
+    """How well the rotation ``R`` (``X_cur = R X_prev``) explains the
+    normalised homogeneous tracks ``x1 -> x2`` with the motion direction
+    that suits it best, without depth: their median Sampson distance (px^2
+    at focal ``f``). For a fixed rotation each track is one linear
+    constraint on the direction (``t . (R x1 x x2) = 0``), so two tracks
+    give a direction: the best of ``samples`` pairs (a fixed draw: the same
+    tracks give the same answer) and of the least-squares direction of all
+    the tracks, refined twice on the better half (Sampson-weighted)."""
+    m = np.cross(x1 @ R.T, x2)  # [N, 3]
+    if len(m) < 2:
+        return float("inf")
+    i, j = np.random.default_rng(0).integers(0, len(m), (2, samples))
+    D = np.vstack([np.cross(m[i], m[j]), np.linalg.svd(m, full_matrices=False)[2][-1:]])
+    D = D[np.linalg.norm(D, axis=1) > 1e-12]
+    r2, den = _sampson2(m, D, R, x1, x2)  # [k, N]
+    k = int(np.argmin(np.median(r2, axis=1)))
+    best, r2, den = float(np.median(r2[k])), r2[k], den[k]
+    for _ in range(2):
+        use = r2 <= np.median(r2)
+        t = np.linalg.svd(m[use] / np.sqrt(den[use])[:, None], full_matrices=False)[2][-1:]
+        r2, den = (x[0] for x in _sampson2(m, t, R, x1, x2))
+        best = min(best, float(np.median(r2)))
+    return best * f * f
+
+
+def _sampson2(m: np.ndarray, D: np.ndarray, R: np.ndarray, x1: np.ndarray, x2: np.ndarray):
+    """Squared Sampson distances ``[k, N]`` of the tracks under ``E = [t]x R``
+    for each direction ``t`` in ``D`` ``[k, 3]`` (``m``: ``R x1 x x2``), and
+    their denominators."""
+    E = skew(D / np.linalg.norm(D, axis=1, keepdims=True)) @ R  # [k, 3, 3]
+    Ex1, Etx2 = x1 @ E.transpose(0, 2, 1), x2 @ E  # [k, N, 3]
+    den = np.maximum(Ex1[..., 0] ** 2 + Ex1[..., 1] ** 2 + Etx2[..., 0] ** 2 + Etx2[..., 1] ** 2, 1e-18)
+    t = D / np.linalg.norm(D, axis=1, keepdims=True)
+    return (t @ m.T) ** 2 / den, den
+
+
 def rotation_parallax_px(a: np.ndarray, b: np.ndarray, K: np.ndarray, R: np.ndarray) -> float:
     """Median distance (px) between the tracks' ends ``b`` and where the
     rotation ``R`` alone (``X_cur = R X_prev``) takes their starts ``a``: the
@@ -679,6 +724,17 @@ def _previous_fits_better(
     x1, x2 = _normalised(a, K), _normalised(b, K)
     fit_prev, fit_model = _fit_directions(x1, x2, np.stack([d_prev / n, d_model]), T_model[:3, :3].T, K[0, 0])
     return bool(fit_prev < fit_model)
+
+
+def _rotation_fits_as_well(a: np.ndarray, b: np.ndarray, K: np.ndarray, R: np.ndarray, w_start: np.ndarray) -> bool:
+    """Whether the rotation ``R`` (``X_cur = R X_prev``) explains the tracks
+    ``a -> b`` at least as well as the start's (Rodrigues vector ``w_start``
+    of the same) does, each with its best direction (``rotation_fit_px2``)."""
+    import cv2
+
+    x1, x2 = _normalised(a, K), _normalised(b, K)
+    R0 = cv2.Rodrigues(np.asarray(w_start, np.float64))[0]
+    return rotation_fit_px2(x1, x2, R, K[0, 0]) <= rotation_fit_px2(x1, x2, R0, K[0, 0])
 
 
 def _model_kept(info: dict) -> dict:
@@ -857,7 +913,9 @@ def refine_step(
     agree = int(((((uv - b) ** 2).sum(1) < (4 * cfg.gate * cfg.sigma_px) ** 2) & inside).sum())
     if cfg.anchor_below > 0 and agree < cfg.anchor_below * inside.sum():
         x_pnp, n_pnp = _pnp_anchor(X[inside], b[inside], K, cfg.anchor_px)
-        if n_pnp >= max(cfg.min_tracks, 1.5 * agree):
+        if n_pnp >= max(cfg.min_tracks, 1.5 * agree) and (
+            not cfg.anchor_epipolar or _rotation_fits_as_well(a, b, K, cv2.Rodrigues(x_pnp[:3])[0], x_m[:3])
+        ):
             if cfg.mode != "full":  # the tracks' direction at the model's step length
                 n = np.linalg.norm(x_pnp[3:])
                 x_pnp[3:] = x_pnp[3:] / n * step if n > 1e-12 else x_m[3:]

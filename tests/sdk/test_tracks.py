@@ -107,6 +107,53 @@ def test_a_wide_baseline_the_model_turned_wrong_is_solved_from_the_tracks_pnp(sc
     assert info["anchored"] == 0 and np.array_equal(T, T_off)
 
 
+def test_an_anchor_whose_rotation_the_tracks_refute_is_not_taken(monkeypatch):
+    """``TrackConfig.anchor_epipolar``: the 4-fps pair with the model 8 deg
+    off, where the real PnP anchor is taken (its rotation fits the tracks);
+    a PnP that claims 200 inliers for a rotation 12 deg off about the optical
+    axis (a wrong model depth on real footage) is refused, bit-equal to no
+    anchor, and taken with the check off. (A yaw or pitch of 12 deg fits
+    these narrow-view tracks about as well as the model's 8 deg: a turn and
+    a sideways step look alike, which is why the check only refuses what
+    fits worse than the start.)"""
+    import abot_edge.tracks as tracks
+
+    cam = SimCamera("room", "handheld", n_frames=6, width=224, height=126, seed=11, fps=4.0)
+    a, b = cam.frame_with_gt(2), cam.frame_with_gt(3)
+    g0, g1 = (cv2.cvtColor(x["image"], cv2.COLOR_RGB2GRAY) for x in (a, b))
+    true, f = inv_T(a["T_world_cam"]) @ b["T_world_cam"], cam.K[0, 0]
+    bad = make_T(true[:3, :3] @ so3_exp(np.radians([4.6, -5.4, 3.0])), 0.5 * true[:3, 3])
+    _, info = refine_step(g0, g1, a["depth"], f, bad, TrackConfig())
+    assert info["anchored"] >= 50
+    wrong = inv_T(make_T(true[:3, :3] @ so3_exp(np.radians([3.0, 0.0, 12.0])), true[:3, 3]))
+    x_wrong = np.r_[cv2.Rodrigues(wrong[:3, :3])[0].ravel(), wrong[:3, 3]]
+    monkeypatch.setattr(tracks, "_pnp_anchor", lambda *args: (x_wrong.copy(), 200))
+    T, info = refine_step(g0, g1, a["depth"], f, bad, TrackConfig())
+    T_none, _ = refine_step(g0, g1, a["depth"], f, bad, TrackConfig(anchor_below=0.0))
+    assert info["anchored"] == 0 and np.array_equal(T, T_none)
+    T, info = refine_step(g0, g1, a["depth"], f, bad, TrackConfig(anchor_epipolar=False))
+    assert info["anchored"] == 200 and not np.array_equal(T, T_none)
+
+
+def test_a_rotations_epipolar_fit_needs_no_depth_and_prefers_the_truth():
+    """``rotation_fit_px2`` on synthetic tracks (0.1 px noise, a forward and
+    a sideways step): the true rotation fits to about the noise, one 1 or 3
+    deg off fits worse, and mistracks on a quarter of the tracks do not
+    change which is better."""
+    from abot_edge.tracks import _normalised, rotation_fit_px2
+
+    for step_dir in ([0, 0, 1], [1, 0, 0.2]):
+        a, b, true, K = _synthetic_tracks(step_dir)
+        b[::4] += np.random.default_rng(1).uniform(-8, 8, (len(b[::4]), 2))
+        x1, x2 = _normalised(a, K), _normalised(b, K)
+        R = true[:3, :3].T  # X_cur = R X_prev
+        fit = rotation_fit_px2(x1, x2, R, K[0, 0])
+        assert fit < 0.05
+        for deg in (1.0, 3.0):
+            off = so3_exp(np.radians(deg) * np.array([0.3, 0.9, 0.3]) / np.linalg.norm([0.3, 0.9, 0.3])) @ R
+            assert rotation_fit_px2(x1, x2, off, K[0, 0]) > 4 * fit, (step_dir, deg)
+
+
 def _synthetic_tracks(step_dir, n=300, noise_px=0.1, seed=0, step_m=0.15):
     """Points 2-6 m ahead seen from two cameras ``step_m`` apart along
     ``step_dir`` (previous camera's frame) with a 2-deg turn: the tracks of a
