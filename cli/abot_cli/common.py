@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import signal
 import sys
 import time
@@ -101,7 +102,7 @@ def track_mode(
     direction: str = "tracks",
     window: int | None = None,
     window_scale: float = 0.0,
-    full_view: bool = False,
+    full_view: bool | str = "auto",
 ):
     """``--track-refine``, ``--track-scale``, ``--track-direction``,
     ``--track-window``, ``--window-scale`` and ``--track-full-view`` -> the
@@ -112,6 +113,16 @@ def track_mode(
     window = WINDOW_FRAMES if window is None else check_track_window(window)
     scale, window_scale = check_track_scale(scale), check_window_scale(window_scale, window)
     return track_setting(mode, scale, direction, window, window_scale, full_view)
+
+
+FULL_VIEW_CHOICES = {"auto": "auto", "on": True, "off": False}
+
+
+def full_view_arg(v: str) -> bool | str:
+    """``--track-full-view [auto|on|off]`` -> ``TrackConfig.full_view`` (True, False or "auto")."""
+    if v not in FULL_VIEW_CHOICES:
+        raise argparse.ArgumentTypeError(f"{v!r}: one of {', '.join(FULL_VIEW_CHOICES)}")
+    return FULL_VIEW_CHOICES[v]
 
 
 def step_smooth(v: float | None, default: float | str | None = None) -> float | str | None:

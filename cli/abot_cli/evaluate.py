@@ -17,6 +17,7 @@ from .common import (
     check_track_scale,
     check_track_window,
     check_window_scale,
+    full_view_arg,
     step_smooth,
     track_mode,
 )
@@ -31,16 +32,18 @@ def _emit(res: dict, out: str | None) -> int:
     return 0
 
 
-def _camera(spec: str | None) -> tuple[int, int, float] | None:
-    """``WxH@HFOV`` (e.g. 620x188@81) -> (width, height, hfov_deg)."""
+def _camera(spec: str | None, fov: bool = True) -> tuple | None:
+    """``WxH@HFOV`` (e.g. 620x188@81) -> (width, height, hfov_deg); without
+    ``fov`` (``bench --camera``), ``WxH`` -> (width, height)."""
     if spec is None:
         return None
     import re
 
-    m = re.fullmatch(r"(\d+)x(\d+)@([\d.]+)", spec)
-    if not m or not 10 <= float(m.group(3)) < 170 or min(int(m.group(1)), int(m.group(2))) < 16:
-        raise AbotEdgeError(f"--camera {spec!r}: expected WIDTHxHEIGHT@HFOV_DEG, e.g. 620x188@81")
-    return int(m.group(1)), int(m.group(2)), float(m.group(3))
+    m = re.fullmatch(r"(\d+)x(\d+)@([\d.]+)" if fov else r"(\d+)x(\d+)", spec)
+    if not m or (fov and not 10 <= float(m.group(3)) < 170) or min(int(m.group(1)), int(m.group(2))) < 16:
+        want = "WIDTHxHEIGHT@HFOV_DEG, e.g. 620x188@81" if fov else "WIDTHxHEIGHT, e.g. 1241x376"
+        raise AbotEdgeError(f"--camera {spec!r}: expected {want}")
+    return (int(m.group(1)), int(m.group(2)), float(m.group(3))) if fov else (int(m.group(1)), int(m.group(2)))
 
 
 def cmd_heldout(args) -> int:
@@ -105,8 +108,10 @@ FOCAL_MODE_HELP = (
 TRACK_DIRECTION_HELP = "the direction the track correction holds each step to (run --track-direction; default tracks)"
 TRACK_FULL_VIEW_HELP = (
     "the KLT tracks on the camera's whole field of view, not only the window the model sees, where the image "
-    "moved 3 px or more (run --track-full-view; default off)"
+    "moved 3 px or more (run --track-full-view: auto, the default, where the window shows less than 70%% of "
+    "the frame; on, the flag alone; off)"
 )
+FULL_VIEW_ARG = {"nargs": "?", "const": True, "default": "auto", "type": full_view_arg, "metavar": "auto|on|off"}
 TRACK_SCALE_HELP = "the KLT tracks at up to N times the model input's resolution (run --track-scale; default 1)"
 TRACK_WINDOW_HELP = (
     f"the tracked corners lifted on the depth they triangulate with the frame N before the previous one (run "
@@ -148,7 +153,9 @@ def cmd_bench(args) -> int:
     feed = {"frames": args.frames, "provider": args.provider, "threads": args.threads, "lookahead": args.lookahead}
     if args.pipeline:
         window = check_track_window(args.track_window)
-        pipe = run_pipeline_bench(args.model, **feed, track_direction=args.track_direction, track_window=window)
+        w, h = _camera(args.camera, fov=False)
+        kw = {"track_direction": args.track_direction, "track_window": window, "camera_size": (h, w)}
+        pipe = run_pipeline_bench(args.model, **feed, **kw)
         return _emit(pipe, args.out)
     reference, torch_note = (None, None) if args.no_torch else _torch_reference(args.model, args.checkpoint)
     res = run_bench(
@@ -269,7 +276,7 @@ def add_commands(sub) -> None:
         "--track-refine", default=None, choices=(*TRACK_MODES, "off"), help="the SDK's KLT track refinement"
     )
     ho.add_argument("--track-scale", type=int, default=1, metavar="N", help=TRACK_SCALE_HELP)
-    ho.add_argument("--track-full-view", action="store_true", help=TRACK_FULL_VIEW_HELP)
+    ho.add_argument("--track-full-view", **FULL_VIEW_ARG, help=TRACK_FULL_VIEW_HELP)
     ho.add_argument("--track-direction", default="tracks", choices=DIRECTIONS, help=TRACK_DIRECTION_HELP)
     ho.add_argument("--track-window", type=int, default=WINDOW_FRAMES, metavar="N", help=TRACK_WINDOW_HELP)
     ho.add_argument("--window-scale", type=float, default=0.0, metavar="S", help=WINDOW_SCALE_HELP + " (default off)")
@@ -305,6 +312,13 @@ def add_commands(sub) -> None:
         action="store_true",
         help="run's pipeline as a user runs it (tracks, filter, dense, map, writers; decode excluded): pipeline_fps "
         "and the latency of each stage",
+    )
+    b.add_argument(
+        "--camera",
+        default="640x480",
+        metavar="WxH",
+        help="with --pipeline, the camera frame's size (default 640x480; a wide one, e.g. KITTI's 1241x376, is "
+        "tracked on its whole view)",
     )
     b.add_argument(
         "--lookahead",
@@ -365,7 +379,7 @@ def add_commands(sub) -> None:
     )
     va.add_argument("--no-vo", action="store_true", help="skip the classical VO baseline")
     va.add_argument("--track-scale", type=int, default=1, metavar="N", help="in the pipeline, " + TRACK_SCALE_HELP)
-    va.add_argument("--track-full-view", action="store_true", help="in the pipeline, " + TRACK_FULL_VIEW_HELP)
+    va.add_argument("--track-full-view", **FULL_VIEW_ARG, help="in the pipeline, " + TRACK_FULL_VIEW_HELP)
     va.add_argument(
         "--track-direction", default="tracks", choices=DIRECTIONS, help="in the pipeline, " + TRACK_DIRECTION_HELP
     )

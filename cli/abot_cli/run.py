@@ -27,6 +27,7 @@ from .common import (
     _Progress,
     _sigterm_to_interrupt,
     focal_setting,
+    full_view_arg,
     track_mode,
 )
 from .common import step_smooth as step_smooth_setting
@@ -73,7 +74,7 @@ def run_stream(
     dense_every: int = 1,
     track_refine: str | None = "direction",
     track_scale: int = 1,
-    track_full_view: bool = False,
+    track_full_view: bool | str = "auto",
     track_direction: str = "tracks",
     track_window: int | None = None,
     window_scale: float = 0.0,
@@ -256,6 +257,7 @@ def run_stream(
             "track_refine": rec.track_cfg.mode if rec.track_cfg is not None else None,
             "track_scale": rec.track_cfg.max_scale if rec.track_cfg is not None else None,
             "track_full_view": rec.track_cfg.full_view if rec.track_cfg is not None else None,
+            "track_whole_view": rec.track_whole_view,  # what it came to for this camera (auto: its aspect)
             "track_direction": rec.track_cfg.direction if rec.track_cfg is not None else None,
             "track_window": rec.track_cfg.window_frames if rec.track_cfg is not None else None,
             "track_fallbacks": rec.stats["track_fallbacks"],
@@ -579,10 +581,14 @@ def add_commands(sub) -> None:
     )
     r.add_argument(
         "--track-full-view",
-        action="store_true",
+        nargs="?",
+        const=True,
+        default="auto",
+        type=full_view_arg,
+        metavar="auto|on|off",
         help="track on the camera's whole field of view, not only the window the model sees, where the image "
-        "moved 3 px or more (default off: better on wide baselines and a KITTI-shaped camera, worse on "
-        "TartanAir's consecutive frames: docs/evaluation.md)",
+        "moved 3 px or more: auto (the default) where the window shows less than 70%% of the frame (a KITTI-like "
+        "3.3:1 camera shows 54%%, a 4:3 one 75%%), on (the flag alone) or off (docs/evaluation.md)",
     )
     r.add_argument(
         "--track-direction",

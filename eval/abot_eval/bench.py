@@ -189,10 +189,13 @@ def run_pipeline_bench(
     lookahead: bool = False,
     track_direction: str = "tracks",
     track_window: int = WINDOW_FRAMES,
+    camera_size: tuple[int, int] = (480, 640),
 ) -> dict:
     """``run``'s pipeline as a user runs it, source decoding excluded: the
-    frames are made beforehand at the camera's size (640x480, fitted by the
-    SDK each step); then per frame the step with its defaults (KLT tracks,
+    frames are made beforehand at the camera's size (``camera_size`` h, w:
+    640x480 by default; a wide one is tracked on its whole view,
+    ``TrackConfig.full_view`` "auto"; fitted by the SDK each step); then
+    per frame the step with its defaults (KLT tracks,
     the still check, the package's step filter, the dense head), the voxel
     map and the trajectory writers. ``pipeline_fps`` and the mean latency of
     each stage (``ms_per_frame``: ``step`` split into its graphs and the
@@ -220,7 +223,10 @@ def run_pipeline_bench(
     )
     vmap = VoxelMap(conf_threshold=rec.package.map_conf)
     inserter = MapInserter(vmap)  # as run builds its map: beside the next frame's step
-    data = make_frames(frames + warmup, 480, 640)
+    h, w = (int(x) for x in camera_size)
+    if h < 16 or w < 16:
+        raise ValueError(f"camera_size={camera_size!r}: at least 16x16 pixels")
+    data = make_frames(frames + warmup, h, w)
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(out_dir or tmp)
         root.mkdir(parents=True, exist_ok=True)
@@ -257,11 +263,12 @@ def run_pipeline_bench(
         "model": str(model_dir),
         "provider": provider,
         "frames": frames,
-        "camera_size": [480, 640],
+        "camera_size": [h, w],
         "pipeline": {
             "track_refine": "direction",
             "track_direction": rec.track_cfg.direction,
             "track_window": rec.track_cfg.window_frames,
+            "track_whole_view": rec.track_whole_view,
             "step_smooth_s": rec.step_filter.tau_s if rec.step_filter else None,
         },
         "feed": "stream (lookahead)" if lookahead else "step",

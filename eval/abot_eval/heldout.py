@@ -228,7 +228,7 @@ def evaluate_sequence(
     track_window: int = WINDOW_FRAMES,
     window_scale: float = 0.0,
     focal: str = "camera",
-    full_view: bool = False,
+    full_view: bool | str = "auto",
 ) -> dict:
     """One held-out sequence (``fps``: the camera's rate; the published
     table is at 15; ``width``, ``height``, ``fov_deg``: the simulated camera,
@@ -334,7 +334,7 @@ def heldout_table(
     track_window: int = WINDOW_FRAMES,
     window_scale: float = 0.0,
     focal: str = "camera",
-    full_view: bool = False,
+    full_view: bool | str = "auto",
 ) -> dict:
     """Sequence ``k``'s seed ``s`` is ``seed_base + 100 k + s``; the published
     table is the default ``sequences`` from ``HELDOUT_SEED_BASE``. ``camera``:

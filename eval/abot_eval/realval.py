@@ -37,7 +37,7 @@ def _stream(
     track_window: int = WINDOW_FRAMES,
     window_scale: float = 0.0,
     focal_px: float | None = None,
-    full_view: bool = False,
+    full_view: bool | str = "auto",
 ) -> tuple[np.ndarray, dict]:
     """The poses ``[N, 4, 4]`` of the model alone or of ``run``'s pipeline,
     and the pipeline's ``TRACK_COUNTS`` (frames the tracks fell back on, were
@@ -53,7 +53,8 @@ def _stream(
         T = np.stack([rec.step(img, timestamp=float(ti)).T_world_cam for img, ti in zip(images, t, strict=True)])
         if not pipeline:
             return T, {}
-        return T, {**{k: int(rec.stats[k]) for k in TRACK_COUNTS}, "window_scale_gain": rec.window_scale_gain()}
+        counts = {k: int(rec.stats[k]) for k in TRACK_COUNTS}
+        return T, {**counts, "window_scale_gain": rec.window_scale_gain(), "track_whole_view": rec.track_whole_view}
 
 
 def wander(T: np.ndarray) -> dict:
@@ -76,7 +77,7 @@ def validate_recording(
     track_window: int = WINDOW_FRAMES,
     window_scale: float = 0.0,
     focal: str = "camera",
-    full_view: bool = False,
+    full_view: bool | str = "auto",
 ) -> dict:
     """One recording ``DIR[@A:B]``: every method's Sim(3) ATE / RPE_t / RPE_r
     (gap 1) and scale, or for a still camera how far each wanders."""
@@ -140,7 +141,7 @@ def validate(
     track_window: int = WINDOW_FRAMES,
     window_scale: float = 0.0,
     focal: str = "camera",
-    full_view: bool = False,
+    full_view: bool | str = "auto",
 ) -> dict:
     """Every ``(name, spec)`` recording; ``targets`` says which of the
     project's bars each moving recording meets. ``track_scale``,

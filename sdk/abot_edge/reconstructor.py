@@ -321,6 +321,8 @@ class StreamingReconstructor:
             "track_direction_from_tracks": 0,
             "track_window_depth": 0,
         }
+        # whether the last frame was tracked on its whole view (TrackConfig.whole_view); None before one
+        self.track_whole_view: bool | None = None
         self._track_prev: tuple[TrackImage, np.ndarray, float] | None = None  # track image, depth, focal of frame n-1
         # the chain's last step (TrackConfig.rotation_previous, direction_previous)
         self._step_prev: np.ndarray | None = None
@@ -444,7 +446,9 @@ class StreamingReconstructor:
         if self.track_cfg is None:
             return frame, None
         cfg = self.track_cfg
-        if not cfg.full_view and cfg.scale_for(rgb.shape[0], rgb.shape[1], self.H, self.W) == 1:
+        h, w = rgb.shape[:2]
+        self.track_whole_view = cfg.whole_view(h, w, self.H, self.W, fit)
+        if not self.track_whole_view and cfg.scale_for(h, w, self.H, self.W) == 1:
             return frame, TrackImage(to_gray_u8(frame))  # the input itself: no second resize
         return frame, track_image(rgb, self.H, self.W, fit, cfg)
 

@@ -176,16 +176,20 @@ class TrackConfig:
     ``window_min_points`` corners hold it and the motion between the two
     frames is at least ``window_min_angle_deg`` off the optical axis.
 
-    ``full_view`` (off by default): the tracks run on the camera's whole
-    field of view, not only on the window of it the model sees (a 4:3
-    camera's top and bottom eighths, 46% of a KITTI frame's width); where
-    the tracks inside the window moved at least ``full_view_min_px``
-    (median; a wide baseline, a fast camera) those outside it join the
-    essential matrix, the rotation and direction tests and the solve, at the
-    median depth of those inside and the same ``depth_rel`` (the solve hardly
-    uses depth), but not the anchor, the window depth or the parallax check,
-    which need the model's depth. Better on wide baselines and the
-    KITTI-shaped camera, worse on TartanAir's consecutive frames
+    ``full_view``: the tracks run on the camera's whole field of view, not
+    only on the window of it the model sees (a 4:3 camera's top and bottom
+    eighths, 46% of a KITTI frame's width): ``True``, ``False`` or
+    ``"auto"`` (the default: where the window shows less than
+    ``full_view_auto_share`` of the frame, ``whole_view``); where the tracks
+    inside the window moved at least ``full_view_min_px`` (median; a wide
+    baseline, a fast camera) those outside it join the essential matrix,
+    the rotation and direction tests, the anchor's epipolar check and the
+    solve, at the median depth of those inside and the same ``depth_rel``
+    (the solve hardly uses depth), but not the anchor's PnP, the window
+    depth or the parallax check, which need the model's depth. On real
+    frames cut to KITTI's 3.3:1 (54% of the width in the window) it more
+    than halves ATE; on 4:3 cameras it is better on wide baselines and
+    worse on TartanAir's consecutive frames, hence the share of 0.7
     (docs/evaluation.md, "The camera's whole field of view").
 
     ``window_scale_tau_s`` (0: off, the default): metres for the step length
@@ -232,8 +236,9 @@ class TrackConfig:
     rotation_previous: bool = True
     direction_homography_max: float = 0.0
     max_scale: int = 1
-    full_view: bool = False
+    full_view: bool | str = "auto"
     full_view_min_px: float = 3.0
+    full_view_auto_share: float = 0.7
     window_frames: int = WINDOW_FRAMES
     window_sigma_px: float = 0.5
     window_depth_rel_max: float = 0.3
@@ -263,6 +268,10 @@ class TrackConfig:
             raise ValueError(
                 f"direction_min_inliers={self.direction_min_inliers!r} must be a share of the tracks in [0, 1]"
             )
+        if not (isinstance(self.full_view, (bool, np.bool_)) or self.full_view == "auto"):
+            raise ValueError(f"full_view={self.full_view!r} must be True, False or 'auto'")
+        if not (0 <= self.full_view_auto_share <= 1):
+            raise ValueError(f"full_view_auto_share={self.full_view_auto_share!r} must be a share in [0, 1]")
         if not (np.isfinite(self.full_view_min_px) and self.full_view_min_px >= 0):
             raise ValueError(f"full_view_min_px={self.full_view_min_px!r} must be pixels >= 0")
         if not (0 <= self.direction_homography_max):
@@ -274,6 +283,17 @@ class TrackConfig:
         (the whole factor ``1 / fit scale``, rounded down), at most ``max_scale``."""
         return int(max(1, min(self.max_scale, np.floor(min(h / H, w / W) + 1e-9))))
 
+    def whole_view(self, h: int, w: int, H: int, W: int, fit: str) -> bool:
+        """Whether a ``h x w`` camera frame fitted to the ``H x W`` input by
+        ``fit`` is tracked on its whole view (``full_view``; ``"auto"``: the
+        input's window shows less than ``full_view_auto_share`` of it)."""
+        if self.full_view != "auto":
+            return bool(self.full_view)
+        from .preprocess import fit_geometry
+
+        _, new_h, new_w, _, _ = fit_geometry(h, w, H, W, fit)
+        return min(H, new_h) * min(W, new_w) < self.full_view_auto_share * new_h * new_w
+
     def as_dict(self) -> dict:
         return asdict(self)
 
@@ -284,7 +304,7 @@ def track_setting(
     direction: str = "tracks",
     window: int = WINDOW_FRAMES,
     window_scale: float = 0.0,
-    full_view: bool = False,
+    full_view: bool | str = "auto",
 ) -> str | TrackConfig | None:
     """The reconstructor's ``track_refine`` for a mode (None / "off": no
     tracks), a track resolution (``TrackConfig.max_scale``), the prior's
@@ -292,10 +312,10 @@ def track_setting(
     (``TrackConfig.window_frames``, 0: off) and the time constant of the
     step length's gain from it (``TrackConfig.window_scale_tau_s``, 0: off)
     and whether the tracks see the camera's whole view
-    (``TrackConfig.full_view``)."""
+    (``TrackConfig.full_view``: True, False or "auto")."""
     if mode in (None, "off"):
         return None
-    if (max_scale, direction, window, window_scale, full_view) == (1, "tracks", WINDOW_FRAMES, 0.0, False):
+    if (max_scale, direction, window, window_scale) == (1, "tracks", WINDOW_FRAMES, 0.0) and full_view == "auto":
         return mode
     return TrackConfig(
         mode,
@@ -303,7 +323,7 @@ def track_setting(
         direction=direction,
         window_frames=window,
         window_scale_tau_s=float(window_scale),
-        full_view=bool(full_view),
+        full_view=full_view,
     )
 
 
@@ -329,12 +349,12 @@ class TrackImage:
 def track_image(rgb: np.ndarray, H: int, W: int, fit: str, cfg: TrackConfig) -> TrackImage:
     """The ``TrackImage`` of a float RGB camera frame for an ``H x W`` model
     input fitted by ``fit`` (``preprocess.fit_to``): at ``cfg.scale_for``
-    times the input, the whole frame where ``cfg.full_view``, else the
+    times the input, the whole frame where ``cfg.whole_view``, else the
     input's window."""
     from .preprocess import fit_resize, fit_to
 
     k = cfg.scale_for(rgb.shape[0], rgb.shape[1], H, W)
-    if not cfg.full_view:
+    if not cfg.whole_view(rgb.shape[0], rgb.shape[1], H, W, fit):
         return TrackImage(to_gray_u8(fit_to(rgb, k * H, k * W, fit)), k)
     whole, x0, y0 = fit_resize(rgb, k * H, k * W, fit)
     return TrackImage(to_gray_u8(whole), k, (x0, y0))

@@ -139,6 +139,15 @@ def test_run_on_video_writes_all_outputs(tiny_package, video, tmp_path, capsys):
     assert "step filter" in capsys.readouterr().err
     assert main([*argv, "--track-refine", "rotation", "--track-scale", "2"]) == 0
     assert json.loads((out3 / "summary.json").read_text())["track_scale"] == 2
+    # the whole view: auto (a 16:9 clip: the window is all of it), the flag alone, off; a clear error otherwise
+    assert s3["track_full_view"] == "auto" and s3["track_whole_view"] is False
+    for flag, setting, whole in ((["--track-full-view"], True, True), (["--track-full-view", "off"], False, False)):
+        assert main([*argv, *flag]) == 0
+        s5 = json.loads((out3 / "summary.json").read_text())
+        assert (s5["track_full_view"], s5["track_whole_view"]) == (setting, whole)
+    with pytest.raises(SystemExit) as e:
+        main([*argv, "--track-full-view", "wide"])
+    assert e.value.code == 2 and "auto, on, off" in capsys.readouterr().err
     assert main([*argv, "--track-scale", "0"]) == 2  # a clear error, not a traceback
     assert "--track-scale 0" in capsys.readouterr().err
 

@@ -793,7 +793,7 @@ def test_the_whole_field_of_view_brings_the_tracks_outside_the_models_window():
     cam = SimCamera("room", "handheld", n_frames=8, width=320, height=240, seed=31, fov_deg=60)
     f0, f1 = cam.frame_with_gt(2), cam.frame_with_gt(5)  # a wide baseline: three frames apart
     rgb = [x["image"].astype(np.float32) / 255 for x in (f0, f1)]
-    on, off = TrackConfig(full_view=True), TrackConfig()
+    on, off = TrackConfig(full_view=True), TrackConfig(full_view=False)
     t0, t1 = (track_image(x, 126, 224, "cover", on) for x in rgb)
     assert t0.gray.shape == (168, 224) and t0.origin == (0, 21) and t0.scale == 1
     crop = to_gray_u8(fit_to(rgb[0], 126, 224, "cover"))
@@ -821,6 +821,42 @@ def test_the_whole_field_of_view_brings_the_tracks_outside_the_models_window():
     assert i_still["tracks"] == (~out).sum()
     with pytest.raises(ValueError, match="full_view_min_px"):
         TrackConfig(full_view_min_px=-1.0)
+
+
+def test_the_whole_view_by_default_where_the_models_window_hides_much_of_the_camera():
+    """``full_view="auto"`` (the default): a KITTI-like 3.3:1 frame (the
+    window shows 54% of it), a portrait phone video and an ultra-wide 3:1
+    one are tracked on their whole view; a 4:3 (75%), EuRoC's 752x480 and
+    a 16:9 camera on the window; ``True`` / ``False`` force it; the
+    reconstructor says which it used; other values are a clear error."""
+    from abot_edge.tracks import track_image
+
+    auto = TrackConfig()
+    assert auto.full_view == "auto"
+    for (h, w), whole in (
+        ((376, 1241), True),
+        ((1920, 1080), True),
+        ((240, 720), True),
+        ((480, 640), False),
+        ((480, 752), False),
+        ((720, 1280), False),
+    ):
+        assert auto.whole_view(h, w, 126, 224, "cover") is whole, (h, w)
+        assert TrackConfig(full_view=True).whole_view(h, w, 126, 224, "cover")
+        assert not TrackConfig(full_view=False).whole_view(h, w, 126, 224, "cover")
+    assert not TrackConfig(full_view_auto_share=0.5).whole_view(376, 1241, 126, 224, "cover")
+    rgb = np.random.default_rng(0).uniform(0, 1, (188, 620, 3)).astype(np.float32)
+    t = track_image(rgb, 126, 224, "cover", auto)
+    assert t.gray.shape == (126, 416) and t.origin == (96, 0)
+    for bad in ({"full_view": "yes"}, {"full_view": 1}, {"full_view_auto_share": 1.5}):
+        with pytest.raises(ValueError, match="full_view"):
+            TrackConfig(**bad)
+    with StreamingReconstructor(DEFAULT, track_refine="direction") as rec:
+        assert rec.track_whole_view is None
+        rec.step((rgb * 255).astype(np.uint8))
+        assert rec.track_whole_view is True and rec._track_prev[0].origin == (96, 0)
+        rec.step((rgb[:, 100:400] * 255).astype(np.uint8))  # 300x188: the window is most of it
+        assert rec.track_whole_view is False
 
 
 def test_the_reconstructor_tracks_the_whole_view_and_steps_as_refine_step():
