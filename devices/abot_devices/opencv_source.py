@@ -25,6 +25,19 @@ def natural_key(name: str):
 CAMERA_INFO = "camera_info.yaml"  # beside a folder's images: their camera (abot-edge record writes it)
 
 
+def _subfolder_hint(folder: Path) -> str:
+    """Where a folder without images has sub-folders that hold some (a
+    dataset layout missing the file that names it): what to do."""
+    subs = sorted(
+        d.name for d in folder.iterdir() if d.is_dir() and any(p.suffix.lower() in IMAGE_EXT for p in d.iterdir())
+    )
+    if not subs:
+        return ""
+    kitti = any(n in ("image_0", "image_1", "image_2", "image_3") for n in subs)
+    need = " (a KITTI odometry folder needs its calib.txt beside image_N/, with a P0:/P2: row)" if kitti else ""
+    return f"; its sub-folder(s) {', '.join(s + '/' for s in subs[:4])} do: pass one of them, or --layout{need}"
+
+
 class FolderSource(FrameSource):
     """Images of a folder in natural order. Timestamps come from
     ``timestamps.txt`` (``name t_ns`` per line, written by ``abot-edge record``)
@@ -41,7 +54,9 @@ class FolderSource(FrameSource):
             (p for p in self.folder.iterdir() if p.suffix.lower() in IMAGE_EXT), key=lambda p: natural_key(p.name)
         )
         if not self.files:
-            raise SourceError(f"{str(self.folder)!r} holds no images ({sorted(IMAGE_EXT)})")
+            raise SourceError(
+                f"{str(self.folder)!r} holds no images ({sorted(IMAGE_EXT)}){_subfolder_hint(self.folder)}"
+            )
         self.fps = fps
         self.t_ns = {}
         ts = self.folder / "timestamps.txt"

@@ -46,3 +46,8 @@ def test_bad_specs(tmp_path):
         open_source("webcam:abc")
     with pytest.raises(SourceError, match="holds no images"):
         FolderSource(tmp_path)
+    # a KITTI folder without its calib.txt reads as a plain folder: the error says where the images are
+    (tmp_path / "image_0").mkdir()
+    cv2.imwrite(str(tmp_path / "image_0" / "000000.png"), np.zeros((8, 8), np.uint8))
+    with pytest.raises(SourceError, match=r"sub-folder\(s\) image_0/ do: .*calib.txt"):
+        open_source(str(tmp_path))
