@@ -93,6 +93,7 @@ def cmd_validate(args) -> int:
         kw["window_scale"] = check_window_scale(args.window_scale, kw["track_window"])
         kw["focal"] = args.focal
         kw["full_view"] = args.track_full_view
+        kw["aspect"] = args.aspect
         res = validate(args.model, recs, vo=not args.no_vo, progress=progress, **kw)
     except ValueError as e:
         raise AbotEdgeError(f"validate: {e}") from None
@@ -378,6 +379,14 @@ def add_commands(sub) -> None:
         "repeatable)",
     )
     va.add_argument("--no-vo", action="store_true", help="skip the classical VO baseline")
+    va.add_argument(
+        "--aspect",
+        type=float,
+        default=None,
+        metavar="R",
+        help="crop every frame about its centre to width / height R first (e.g. 3.3: a 640x480 recording as seen "
+        "by a KITTI-shaped 3.3:1 camera, the same focal; the intrinsics follow)",
+    )
     va.add_argument("--track-scale", type=int, default=1, metavar="N", help="in the pipeline, " + TRACK_SCALE_HELP)
     va.add_argument("--track-full-view", **FULL_VIEW_ARG, help="in the pipeline, " + TRACK_FULL_VIEW_HELP)
     va.add_argument(

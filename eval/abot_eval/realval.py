@@ -57,6 +57,30 @@ def _stream(
         return T, {**counts, "window_scale_gain": rec.window_scale_gain(), "track_whole_view": rec.track_whole_view}
 
 
+def crop_to_aspect(images: list[np.ndarray], K: np.ndarray, aspect: float) -> tuple[list[np.ndarray], np.ndarray]:
+    """The frames centre-cropped to ``width / height = aspect`` (rows off the
+    top and bottom of a narrower frame, columns off the sides of a wider
+    one) and their intrinsics with the principal point moved: a recording
+    seen by a camera of another shape (e.g. 3.3 for KITTI's 1241x376) with
+    the same focal and real pixels."""
+    if not (np.isfinite(aspect) and 0.2 <= aspect <= 10):
+        raise ValueError(f"aspect={aspect!r}: a width / height between 0.2 and 10")
+    shapes = {im.shape[:2] for im in images}
+    if len(shapes) != 1:
+        raise ValueError(f"frames of {len(shapes)} sizes ({sorted(shapes)}): one size to crop to an aspect")
+    h, w = shapes.pop()
+    K = np.array(K, np.float64, copy=True)
+    if w / h < aspect:
+        nh = max(1, int(round(w / aspect)))
+        y0 = (h - nh) // 2
+        K[1, 2] -= y0
+        return [np.ascontiguousarray(im[y0 : y0 + nh]) for im in images], K
+    nw = max(1, int(round(h * aspect)))
+    x0 = (w - nw) // 2
+    K[0, 2] -= x0
+    return [np.ascontiguousarray(im[:, x0 : x0 + nw]) for im in images], K
+
+
 def wander(T: np.ndarray) -> dict:
     """How far a trajectory moves from its first pose: the largest distance and the final one (m)."""
     d = np.linalg.norm(T[:, :3, 3] - T[0, :3, 3], axis=1)
@@ -78,9 +102,12 @@ def validate_recording(
     window_scale: float = 0.0,
     focal: str = "camera",
     full_view: bool | str = "auto",
+    aspect: float | None = None,
 ) -> dict:
     """One recording ``DIR[@A:B]``: every method's Sim(3) ATE / RPE_t / RPE_r
-    (gap 1) and scale, or for a still camera how far each wanders."""
+    (gap 1) and scale, or for a still camera how far each wanders.
+    ``aspect``: each frame centre-cropped to that width / height first
+    (``crop_to_aspect``)."""
     seq = open_layout(spec)
     if not seq.has_gt:
         raise ValueError(f"{spec!r}: the {seq.layout} recording has no ground truth to validate against")
@@ -97,13 +124,16 @@ def validate_recording(
     imgs = [im for _, im in images]
     t = seq.t_ns[idx] * 1e-9
     T_gt = seq.poses[idx]
+    K_px = seq.K_px
+    if aspect is not None:
+        imgs, K_px = crop_to_aspect(imgs, K_px, aspect)
     est = {"model": _stream(model_dir, imgs, t, False)[0]}
     kw = {"track_window": track_window, "window_scale": window_scale, "full_view": full_view}
     kw["focal_px"] = seq.focal_px if check_focal_mode(focal) == "camera" else None
     est["pipeline"], counts = _stream(model_dir, imgs, t, True, track_scale, track_direction, **kw)
     est["constant_velocity"] = constant_velocity(T_gt)
     if vo:
-        est["classical_vo"] = classical_vo(imgs, seq.K_px)
+        est["classical_vo"] = classical_vo(imgs, K_px)
     row = {
         "name": name or spec,
         "spec": spec,
@@ -111,6 +141,7 @@ def validate_recording(
         "frames": len(idx),
         "frames_without_pose": int((~ok).sum()),
         "unreadable": skipped,
+        "size": list(imgs[0].shape[:2]) if imgs else None,
         "fps": seq.fps,
         "gt_spread_m": wander(T_gt)["max_m"],
         **counts,
@@ -142,15 +173,17 @@ def validate(
     window_scale: float = 0.0,
     focal: str = "camera",
     full_view: bool | str = "auto",
+    aspect: float | None = None,
 ) -> dict:
     """Every ``(name, spec)`` recording; ``targets`` says which of the
     project's bars each moving recording meets. ``track_scale``,
     ``track_direction``, ``track_window``, ``window_scale``, ``full_view``:
     the pipeline's ``TrackConfig.max_scale``, ``direction``,
-    ``window_frames``, ``window_scale_tau_s`` and ``full_view``."""
+    ``window_frames``, ``window_scale_tau_s`` and ``full_view``; ``aspect``:
+    every frame centre-cropped to that width / height (``crop_to_aspect``)."""
     rows = []
     kw = {"track_window": track_window, "window_scale": window_scale, "focal": check_focal_mode(focal)}
-    kw["full_view"] = full_view
+    kw["full_view"], kw["aspect"] = full_view, aspect
     for name, spec in recordings:
         rows.append(validate_recording(model_dir, spec, name, vo, track_scale, track_direction, **kw))
         if progress is not None:
@@ -163,6 +196,7 @@ def validate(
         "window_scale": window_scale,
         "focal": focal,
         "full_view": full_view,
+        "aspect": aspect,
         "recordings": rows,
         "targets": targets(rows),
     }

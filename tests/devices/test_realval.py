@@ -75,6 +75,34 @@ def test_validate_scores_moving_and_still_recordings(tiny_package, recordings, t
     assert "| mov (10 frames) |" in capsys.readouterr().err
 
 
+def test_a_recording_seen_by_a_camera_of_another_shape(tiny_package, recordings, tmp_path, capsys):
+    """``validate --aspect``: the frames centre-cropped to the aspect, the
+    principal point moved with them (a 96x72 recording at 2:1 is 96x48,
+    12 rows off the top; at 1:1 72x72, 12 columns off the left); the
+    report says the size and the aspect; one that makes no sense is a clear
+    error."""
+    from abot_eval.realval import crop_to_aspect
+
+    K = np.array([[80.0, 0, 47.5], [0, 80.0, 35.5], [0, 0, 1]])
+    img = np.arange(72 * 96 * 3, dtype=np.uint8).reshape(72, 96, 3)
+    (out,), K2 = crop_to_aspect([img], K, 2.0)
+    assert out.shape == (48, 96, 3) and np.array_equal(out, img[12:60]) and out.flags["C_CONTIGUOUS"]
+    assert K2[1, 2] == 23.5 and K2[0, 2] == 47.5 and K2[0, 0] == 80.0 and K[1, 2] == 35.5
+    (out,), K2 = crop_to_aspect([img], K, 1.0)
+    assert out.shape == (72, 72, 3) and np.array_equal(out, img[:, 12:84]) and K2[0, 2] == 35.5
+    with pytest.raises(ValueError, match="one size"):
+        crop_to_aspect([img, img[:60]], K, 2.0)
+    moving, _ = recordings
+    rep_path = tmp_path / "aspect.json"
+    args = ["validate", "--model", str(tiny_package), "--recording", f"mov={moving}@0:6", "--aspect", "2"]
+    assert main([*args, "--out", str(rep_path)]) == 0
+    rep = json.loads(rep_path.read_text())
+    assert rep["aspect"] == 2.0 and rep["recordings"][0]["size"] == [48, 96]
+    assert np.isfinite(rep["recordings"][0]["classical_vo"]["ate_rmse"])
+    assert main([*args[:-1], "40"]) == 2
+    assert "between 0.2 and 10" in capsys.readouterr().err
+
+
 def test_targets_and_wander_on_known_figures():
     T = np.tile(np.eye(4), (3, 1, 1))
     T[1, 0, 3], T[2, 0, 3] = 0.03, 0.01
