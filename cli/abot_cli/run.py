@@ -263,6 +263,8 @@ def run_stream(
             "track_fallbacks": rec.stats["track_fallbacks"],
             "track_steps_shrunk": rec.stats["track_steps_shrunk"],  # the parallax check: a still camera
             "track_anchored": rec.stats["track_anchored"],  # solved from the tracks' PnP: a wide baseline
+            # restarted from the tracks' essential matrix: the start had lost them
+            "track_rescued": rec.stats["track_rescued"],
             # the solve started from the previous step's rotation / direction, not the model's
             "track_rotation_from_previous": rec.stats["track_rotation_from_previous"],
             "track_direction_from_previous": rec.stats["track_direction_from_previous"],

@@ -27,11 +27,12 @@ def check_focal_mode(focal: str) -> str:
 
 
 # the reconstructor's counts of what the track correction did, reported per sequence / recording: the frames
-# it fell back on, was anchored by PnP on, started from the previous step's rotation / direction on, took the tracks'
-# direction on, lifted on the window's depth
+# it fell back on, was anchored by PnP on, restarted from the essential matrix on, started from the previous
+# step's rotation / direction on, took the tracks' direction on, lifted on the window's depth
 TRACK_COUNTS = (
     "track_fallbacks",
     "track_anchored",
+    "track_rescued",
     "track_rotation_from_previous",
     "track_direction_from_previous",
     "track_direction_from_tracks",

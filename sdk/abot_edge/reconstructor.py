@@ -316,6 +316,7 @@ class StreamingReconstructor:
             "track_fallbacks": 0,
             "track_steps_shrunk": 0,
             "track_anchored": 0,
+            "track_rescued": 0,
             "track_rotation_from_previous": 0,
             "track_direction_from_previous": 0,
             "track_direction_from_tracks": 0,
@@ -789,6 +790,7 @@ class StreamingReconstructor:
             self.stats["track_fallbacks"] += int(track_info["used"] == 0)
             self.stats["track_steps_shrunk"] += int("length_scale" in track_info)
             self.stats["track_anchored"] += int(track_info["anchored"] > 0)
+            self.stats["track_rescued"] += int("rescued" in track_info)
             self.stats["track_rotation_from_previous"] += int(track_info["rotation_from_previous"])
             self.stats["track_direction_from_previous"] += int(track_info["direction_from_previous"])
             self.stats["track_direction_from_tracks"] += int(track_info["direction_from_tracks"])

@@ -141,7 +141,13 @@ class TrackConfig:
     ``min_tracks`` and 1.5x the tracks the model's pose kept and, with
     ``anchor_epipolar`` (on by default), its rotation's epipolar fit to the
     tracks (``rotation_fit_px2``: the direction that suits it best, no
-    depth) is no worse than the start's; 0 turns it off.
+    depth) is no worse than the start's; 0 turns it off. Where fewer than
+    ``min_tracks`` tracks lie within the mistrack bound of the start all the
+    same (a rotation many degrees off on a frame with few tracks), with
+    ``rescue_essential`` (on by default) the tracks' essential matrix's pose
+    (its rotation and direction at the start's step length) becomes the
+    start if enough lie within the bound of it; else the model's pose comes
+    back unchanged, as it does without the rescue.
 
     ``direction``: the direction the prior holds the translation to:
     ``"tracks"`` (the default; see the module docstring) the tracks'
@@ -228,6 +234,7 @@ class TrackConfig:
     anchor_below: float = 0.5
     anchor_px: float = 2.0
     anchor_epipolar: bool = True
+    rescue_essential: bool = True
     direction: str = "tracks"
     direction_parallax_px: float = 1.5
     direction_min_deg: float = 30.0
@@ -826,7 +833,8 @@ def refine_step(
     refined pose and ``{tracks, used, rot_change_deg, anchored,
     rotation_from_previous, direction_from_previous, direction_from_tracks}``
     (``anchored``: the PnP anchor's inliers, 0 where the solve started at the
-    model's pose; ``rotation_from_previous``: it started from the previous
+    model's pose; ``rescued``, only where ``rescue_essential`` restarted it:
+    the essential matrix's inliers; ``rotation_from_previous``: it started from the previous
     step's rotation; ``direction_from_previous``: the tests of the tracks'
     direction started from the previous step's; ``direction_from_tracks``:
     the prior held the tracks' direction); with fewer than ``min_tracks``
@@ -848,7 +856,7 @@ def refine_step(
         if window is not None:
             window = (window[0][inside], window[1][inside], window[2])
         inside = inside[inside]
-    info["tracks"] = len(a)
+    info["tracks"] = n_all = len(a)
     if len(a) < cfg.min_tracks:
         return T_prev_cur, info
     K = track_pinhole(focal_px, H, W)
@@ -943,6 +951,25 @@ def refine_step(
             step = np.linalg.norm(x_m[3:])
             info["anchored"] = n_pnp
             uv, J, jz, kappa = at(x_m)
+
+    def kept(uv, jz, kappa):
+        """The tracks within the mistrack bound (``4 gate``, Mahalanobis) at a start."""
+        r = uv - b
+        jr = (jz * r).sum(1)
+        return ((r * r).sum(1) - kappa * jr**2) / cfg.sigma_px**2 < (4 * cfg.gate) ** 2
+
+    keep = kept(uv, jz, kappa)  # mistracks, judged at the start (the model's pose or the anchor)
+    if keep.sum() < cfg.min_tracks and cfg.rescue_essential and n_all >= MIN_GEOMETRY_TRACKS:
+        g = geometry if geometry is not None and geometry.fits(K, n_all) else epipolar(a, b, K)
+        if g.n >= MIN_GEOMETRY_TRACKS:
+            x_E = np.r_[cv2.Rodrigues(g.R)[0].ravel(), -g.R @ (g.d * step)]
+            uv_E, J_E, jz_E, kappa_E = at(x_E)
+            keep_E = kept(uv_E, jz_E, kappa_E)
+            if keep_E.sum() >= cfg.min_tracks:
+                x_m, uv, J, jz, kappa, keep = x_E, uv_E, J_E, jz_E, kappa_E, keep_E
+                info["rescued"] = int(g.n)
+    if keep.sum() < cfg.min_tracks:
+        return T_model, _model_kept(info)
     I_m = np.zeros((6, 6))
     I_m[:3, :3] = np.eye(3) / cfg.prior_rot_rad**2
     d = x_m[3:] / step if step > 1e-12 else np.zeros(3)
@@ -950,7 +977,6 @@ def refine_step(
     s_across = cfg.prior_trans_rel * step + cfg.prior_trans_m
     s_along = cfg.prior_length_rel * step + cfg.prior_trans_m
     I_m[3:, 3:] = (np.eye(3) - along) / s_across**2 + along / s_along**2
-    keep = None
     x = x_m.copy()
     for it in range(cfg.iterations):
         if it:
@@ -958,10 +984,6 @@ def refine_step(
         r = uv - b  # [N, 2]
         jr = (jz * r).sum(1)  # [N]
         m2 = ((r * r).sum(1) - kappa * jr**2) / cfg.sigma_px**2  # [N] squared Mahalanobis residual
-        if keep is None:
-            keep = m2 < (4 * cfg.gate) ** 2  # mistracks, judged at the start (the model's pose or the anchor)
-            if keep.sum() < cfg.min_tracks:
-                return T_model, _model_kept(info)
         w = np.where(m2 < cfg.gate**2, 1.0, cfg.gate / np.sqrt(np.maximum(m2, 1e-12))) * keep  # [N] Huber
         Jj = np.einsum("nki,nk->ni", J, jz)  # [N, 6]
         Jw = (J * w[:, None, None]).reshape(-1, 6)  # [2N, 6]

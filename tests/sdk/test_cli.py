@@ -108,6 +108,7 @@ def test_run_on_video_writes_all_outputs(tiny_package, video, tmp_path, capsys):
     assert s3["track_refine"] == "rotation" and 0 <= s3["track_fallbacks"] <= 5 and s3["map_points"] == 0
     assert {"dense_head", "tracks"} <= set(s3["latency_ms"]) and len(read_tum(out3 / "trajectory_tum.txt")[0]) == 6
     assert s3["track_scale"] == 1 and 0 <= s3["track_anchored"] <= 5 - s3["track_fallbacks"]
+    assert 0 <= s3["track_rescued"] <= 5 - s3["track_fallbacks"]
     assert s3["track_direction"] == "tracks" and 0 <= s3["track_direction_from_tracks"] <= 5
     assert s3["track_window"] == 10 and s3["track_window_depth"] == 0  # 6 frames: none has one 10 back
     out4 = tmp_path / "model_dir"

@@ -135,6 +135,30 @@ def test_an_anchor_whose_rotation_the_tracks_refute_is_not_taken(monkeypatch):
     assert info["anchored"] == 200 and not np.array_equal(T, T_none)
 
 
+def test_a_start_that_loses_the_tracks_restarts_from_their_essential_matrix():
+    """``TrackConfig.rescue_essential``: the 4-fps pair with 40 of its
+    tracks (a low-texture frame), the model's pose turned 30 deg about the
+    optical axis and 10 and 5 about the others, and no anchor: fewer than
+    ``min_tracks`` are within the mistrack bound of it, and without the
+    rescue the model's pose comes back untouched (``used`` 0); with it the
+    solve starts from the tracks' essential matrix and ends within 1.5 deg of
+    the truth at the model's step length."""
+    cam = SimCamera("room", "handheld", n_frames=6, width=224, height=126, seed=11, fps=4.0)
+    a, b = cam.frame_with_gt(2), cam.frame_with_gt(3)
+    g0, g1 = (cv2.cvtColor(x["image"], cv2.COLOR_RGB2GRAY) for x in (a, b))
+    true, f = inv_T(a["T_world_cam"]) @ b["T_world_cam"], cam.K[0, 0]
+    p, q = klt_tracks(g0, g1, TrackConfig())
+    few = (p[:: len(p) // 40][:40], q[:: len(p) // 40][:40])
+    bad = make_T(true[:3, :3] @ so3_exp(np.radians([5.0, 10.0, 30.0])), 0.5 * true[:3, 3])
+    off = TrackConfig(anchor_below=0.0, rescue_essential=False)
+    T, info = refine_step(g0, g1, a["depth"], f, bad, off, few)
+    assert info["used"] == 0 and np.array_equal(T, bad) and "rescued" not in info
+    T, info = refine_step(g0, g1, a["depth"], f, bad, TrackConfig(anchor_below=0.0), few)
+    assert info["rescued"] >= 20 and info["used"] >= 20
+    assert rot_deg(T[:3, :3].T @ true[:3, :3]) < 1.5
+    assert np.linalg.norm(T[:3, 3]) == pytest.approx(np.linalg.norm(bad[:3, 3]), rel=1e-9)
+
+
 def test_a_rotations_epipolar_fit_needs_no_depth_and_prefers_the_truth():
     """``rotation_fit_px2`` on synthetic tracks (0.1 px noise, a forward and
     a sideways step): the true rotation fits to about the noise, one 1 or 3
