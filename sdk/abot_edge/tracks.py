@@ -527,11 +527,19 @@ def _sampson_px2(E: np.ndarray, x1: np.ndarray, x2: np.ndarray, f: float) -> flo
     return float(np.median(_sampson_signed(E, x1, x2) ** 2)) * f * f
 
 
+def _sampson_terms(E: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The Sampson distance's numerator ``x2^T E x1`` and squared
+    denominator of ``x1 -> x2`` ``[N, 3]`` under ``E`` ``[..., 3, 3]`` (any
+    batch of matrices) -> two ``[..., N]``."""
+    Ex1, Etx2 = x1 @ np.swapaxes(E, -1, -2), x2 @ E
+    den = Ex1[..., 0] ** 2 + Ex1[..., 1] ** 2 + Etx2[..., 0] ** 2 + Etx2[..., 1] ** 2
+    return np.sum(x2 * Ex1, -1), np.maximum(den, 1e-18)
+
+
 def _sampson_signed(E: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
-    """Signed Sampson distances (normalised units) of ``x1 -> x2`` under ``E``."""
-    Ex1, Etx2 = x1 @ E.T, x2 @ E
-    den = Ex1[:, 0] ** 2 + Ex1[:, 1] ** 2 + Etx2[:, 0] ** 2 + Etx2[:, 1] ** 2
-    return np.sum(x2 * Ex1, 1) / np.sqrt(np.maximum(den, 1e-18))
+    """Signed Sampson distances (normalised units) of ``x1 -> x2`` under ``E`` ``[..., 3, 3]``."""
+    num, den = _sampson_terms(E, x1, x2)
+    return num / np.sqrt(den)
 
 
 def direction_fit_px2(
@@ -568,10 +576,7 @@ def _fit_directions(
     def res(W):
         """Residuals ``[k, 4, N]`` at each direction's ``W [k, 3]`` and its steps."""
         R = so3_exp(W[:, None] + probe) @ R0  # [k, 4, 3, 3]
-        E = skew(-(R @ D[:, None, :, None])[..., 0]) @ R
-        Ex1, Etx2 = x1 @ E.transpose(0, 1, 3, 2), x2 @ E  # [k, 4, N, 3]
-        den = Ex1[..., 0] ** 2 + Ex1[..., 1] ** 2 + Etx2[..., 0] ** 2 + Etx2[..., 1] ** 2
-        return np.sum(x2 * Ex1, -1) / np.sqrt(np.maximum(den, 1e-18))
+        return _sampson_signed(skew(-(R @ D[:, None, :, None])[..., 0]) @ R, x1, x2)
 
     def med(r):  # [k, N] -> [k]
         return np.median(r**2, axis=-1) * f * f
@@ -614,26 +619,17 @@ def rotation_fit_px2(x1: np.ndarray, x2: np.ndarray, R: np.ndarray, f: float, sa
     i, j = np.random.default_rng(0).integers(0, len(m), (2, samples))
     D = np.vstack([np.cross(m[i], m[j]), np.linalg.svd(m, full_matrices=False)[2][-1:]])
     D = D[np.linalg.norm(D, axis=1) > 1e-12]
-    r2, den = _sampson2(m, D, R, x1, x2)  # [k, N]
+    num, den = _sampson_terms(skew(D / np.linalg.norm(D, axis=1, keepdims=True)) @ R, x1, x2)  # [k, N]
+    r2 = num**2 / den
     k = int(np.argmin(np.median(r2, axis=1)))
     best, r2, den = float(np.median(r2[k])), r2[k], den[k]
     for _ in range(2):
         use = r2 <= np.median(r2)
-        t = np.linalg.svd(m[use] / np.sqrt(den[use])[:, None], full_matrices=False)[2][-1:]
-        r2, den = (x[0] for x in _sampson2(m, t, R, x1, x2))
+        t = np.linalg.svd(m[use] / np.sqrt(den[use])[:, None], full_matrices=False)[2][-1]
+        num, den = _sampson_terms(skew(t) @ R, x1, x2)
+        r2 = num**2 / den
         best = min(best, float(np.median(r2)))
     return best * f * f
-
-
-def _sampson2(m: np.ndarray, D: np.ndarray, R: np.ndarray, x1: np.ndarray, x2: np.ndarray):
-    """Squared Sampson distances ``[k, N]`` of the tracks under ``E = [t]x R``
-    for each direction ``t`` in ``D`` ``[k, 3]`` (``m``: ``R x1 x x2``), and
-    their denominators."""
-    E = skew(D / np.linalg.norm(D, axis=1, keepdims=True)) @ R  # [k, 3, 3]
-    Ex1, Etx2 = x1 @ E.transpose(0, 2, 1), x2 @ E  # [k, N, 3]
-    den = np.maximum(Ex1[..., 0] ** 2 + Ex1[..., 1] ** 2 + Etx2[..., 0] ** 2 + Etx2[..., 1] ** 2, 1e-18)
-    t = D / np.linalg.norm(D, axis=1, keepdims=True)
-    return (t @ m.T) ** 2 / den, den
 
 
 def rotation_parallax_px(a: np.ndarray, b: np.ndarray, K: np.ndarray, R: np.ndarray) -> float:
