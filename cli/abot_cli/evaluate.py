@@ -109,7 +109,7 @@ FOCAL_MODE_HELP = (
 TRACK_DIRECTION_HELP = "the direction the track correction holds each step to (run --track-direction; default tracks)"
 TRACK_FULL_VIEW_HELP = (
     "the KLT tracks on the camera's whole field of view, not only the window the model sees, where the image "
-    "moved 3 px or more (run --track-full-view: auto, the default, where the window shows less than 70%% of "
+    "moved 3 px or more (run --track-full-view: auto, the default, where the window shows less than 80%% of "
     "the frame; on, the flag alone; off)"
 )
 FULL_VIEW_ARG = {"nargs": "?", "const": True, "default": "auto", "type": full_view_arg, "metavar": "auto|on|off"}

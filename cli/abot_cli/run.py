@@ -589,8 +589,9 @@ def add_commands(sub) -> None:
         type=full_view_arg,
         metavar="auto|on|off",
         help="track on the camera's whole field of view, not only the window the model sees, where the image "
-        "moved 3 px or more: auto (the default) where the window shows less than 70%% of the frame (a KITTI-like "
-        "3.3:1 camera shows 54%%, a 4:3 one 75%%), on (the flag alone) or off (docs/evaluation.md)",
+        "moved 3 px or more: auto (the default) where the window shows less than 80%% of the frame (a KITTI-like "
+        "3.3:1 camera shows 54%%, a 4:3 one 75%%, a 16:9 one all of it), on (the flag alone) or off "
+        "(docs/evaluation.md)",
     )
     r.add_argument(
         "--track-direction",

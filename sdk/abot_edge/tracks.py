@@ -194,8 +194,9 @@ class TrackConfig:
     (the solve hardly uses depth), but not the anchor's PnP, the window
     depth or the parallax check, which need the model's depth. On real
     frames cut to KITTI's 3.3:1 (54% of the width in the window) it more
-    than halves ATE; on 4:3 cameras it is better on wide baselines and
-    worse on TartanAir's consecutive frames, hence the share of 0.7
+    than halves ATE; on 4:3 cameras (75%) it lowers RPE_t and RPE_r on wide
+    baselines and keeps ATE level, hence the share of 0.8: 4:3 and wider
+    get the whole view, 3:2, EuRoC's 752x480 and 16:9 the window
     (docs/evaluation.md, "The camera's whole field of view").
 
     ``window_scale_tau_s`` (0: off, the default): metres for the step length
@@ -245,7 +246,7 @@ class TrackConfig:
     max_scale: int = 1
     full_view: bool | str = "auto"
     full_view_min_px: float = 3.0
-    full_view_auto_share: float = 0.7
+    full_view_auto_share: float = 0.8
     window_frames: int = WINDOW_FRAMES
     window_sigma_px: float = 0.5
     window_depth_rel_max: float = 0.3

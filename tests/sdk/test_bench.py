@@ -68,7 +68,7 @@ def test_pipeline_bench_reports_every_stage_of_runs_pipeline(tiny_package, tmp_p
     rows = [ln for ln in (tmp_path / "trajectory_tum.txt").read_text().splitlines() if not ln.startswith("#")]
     assert len(rows) == 12 and r["map_points"] > 0
     assert r["pipeline"]["track_direction"] == "tracks" and r["pipeline"]["track_window"] == 10  # run's default
-    assert r["camera_size"] == [480, 640] and r["pipeline"]["track_whole_view"] is False  # 4:3: the window
+    assert r["camera_size"] == [480, 640] and r["pipeline"]["track_whole_view"] is True  # 4:3: the whole view
     wide = run_pipeline_bench(tiny_package, frames=4, warmup=2, camera_size=(188, 620))
     assert wide["camera_size"] == [188, 620] and wide["pipeline"]["track_whole_view"] is True  # KITTI's shape
     assert wide["ms_per_frame"]["step_parts"]["tracks"] > 0

@@ -849,10 +849,11 @@ def test_the_whole_field_of_view_brings_the_tracks_outside_the_models_window():
 
 def test_the_whole_view_by_default_where_the_models_window_hides_much_of_the_camera():
     """``full_view="auto"`` (the default): a KITTI-like 3.3:1 frame (the
-    window shows 54% of it), a portrait phone video and an ultra-wide 3:1
-    one are tracked on their whole view; a 4:3 (75%), EuRoC's 752x480 and
-    a 16:9 camera on the window; ``True`` / ``False`` force it; the
-    reconstructor says which it used; other values are a clear error."""
+    window shows 54% of it), a portrait phone video, an ultra-wide 3:1 one
+    and a 4:3 camera (75%) are tracked on their whole view; a 3:2 (84%),
+    EuRoC's 752x480 (89%) and a 16:9 camera on the window; ``True`` /
+    ``False`` force it; the reconstructor says which it used; other values
+    are a clear error."""
     from abot_edge.tracks import track_image
 
     auto = TrackConfig()
@@ -861,7 +862,8 @@ def test_the_whole_view_by_default_where_the_models_window_hides_much_of_the_cam
         ((376, 1241), True),
         ((1920, 1080), True),
         ((240, 720), True),
-        ((480, 640), False),
+        ((480, 640), True),
+        ((400, 600), False),
         ((480, 752), False),
         ((720, 1280), False),
     ):
@@ -869,6 +871,7 @@ def test_the_whole_view_by_default_where_the_models_window_hides_much_of_the_cam
         assert TrackConfig(full_view=True).whole_view(h, w, 126, 224, "cover")
         assert not TrackConfig(full_view=False).whole_view(h, w, 126, 224, "cover")
     assert not TrackConfig(full_view_auto_share=0.5).whole_view(376, 1241, 126, 224, "cover")
+    assert not TrackConfig(full_view_auto_share=0.7).whole_view(480, 640, 126, 224, "cover")
     rgb = np.random.default_rng(0).uniform(0, 1, (188, 620, 3)).astype(np.float32)
     t = track_image(rgb, 126, 224, "cover", auto)
     assert t.gray.shape == (126, 416) and t.origin == (96, 0)
