@@ -199,6 +199,18 @@ class TrackConfig:
     get the whole view, 3:2, EuRoC's 752x480 and 16:9 the window
     (docs/evaluation.md, "The camera's whole field of view").
 
+    ``gain_match`` (0: off): an exposure step breaks the brightness
+    constancy LK assumes (a 30% step loses 93% of the tracks on a textured
+    pair, the rest 0.9 px off). Where the tracked corners' 7x7 means say the
+    current image is more than this share brighter or darker than the
+    previous one (the images' means where fewer than 8 tracks survived), the
+    corners are tracked again on the current image scaled back, and that
+    pass is kept where more tracks survive it. On the recordings here it
+    changes little (eleven 4:3 sets level, TartanAir 0.524 -> 0.507 m);
+    under a simulated exposure walk it keeps the pipeline near its figures
+    without one (docs/evaluation.md, "Exposure changes"). The window
+    depth's back-tracking does not use it.
+
     ``window_scale_tau_s`` (0: off, the default): metres for the step length
     from the model's depth. Where the solve lifts the corners on the window
     depth (the same gate: sideways motion only), the median ratio of the
@@ -247,6 +259,7 @@ class TrackConfig:
     full_view: bool | str = "auto"
     full_view_min_px: float = 3.0
     full_view_auto_share: float = 0.8
+    gain_match: float = 0.05
     window_frames: int = WINDOW_FRAMES
     window_sigma_px: float = 0.5
     window_depth_rel_max: float = 0.3
@@ -278,6 +291,8 @@ class TrackConfig:
             )
         if not (isinstance(self.full_view, (bool, np.bool_)) or self.full_view == "auto"):
             raise ValueError(f"full_view={self.full_view!r} must be True, False or 'auto'")
+        if not (np.isfinite(self.gain_match) and self.gain_match >= 0):
+            raise ValueError(f"gain_match={self.gain_match!r} must be a share >= 0 (0: off)")
         if not (0 <= self.full_view_auto_share <= 1):
             raise ValueError(f"full_view_auto_share={self.full_view_auto_share!r} must be a share in [0, 1]")
         if not (np.isfinite(self.full_view_min_px) and self.full_view_min_px >= 0):
@@ -397,6 +412,23 @@ def _lk(g0: np.ndarray, g1: np.ndarray, p0: np.ndarray, cfg: TrackConfig, scale:
     return p1.reshape(-1, 2), st.ravel() == 1
 
 
+def _track_gain(g0: np.ndarray, g1: np.ndarray, p0: np.ndarray, p1: np.ndarray) -> float:
+    """The brightness ratio of ``g1`` to ``g0`` where the tracks ``p0 -> p1``
+    see the same surface: the median ratio of their 7x7 means."""
+    import cv2
+
+    def at(g, p):
+        m = cv2.blur(g.astype(np.float32), (7, 7))
+        return cv2.remap(m, p[:, :1].astype(np.float32), p[:, 1:].astype(np.float32), cv2.INTER_LINEAR).ravel()
+
+    if len(p0) < 8:  # the step lost nearly every track: the images' mean brightness instead
+        m0, m1 = float(np.mean(g0)), float(np.mean(g1))
+        return m1 / m0 if m0 >= 1.0 and m1 >= 1.0 else 1.0
+    a, b = at(g0, p0), at(g1, p1)
+    use = (a > 8) & (a < 247) & (b > 8) & (b < 247)
+    return float(np.median(b[use] / a[use])) if use.sum() >= 8 else 1.0
+
+
 def _to_input(p: np.ndarray, scale: int, origin: tuple[int, int] = (0, 0)) -> np.ndarray:
     """Pixels of the image at ``scale`` times the model input, whose window
     is at ``origin`` in it -> the input's (pixel centres: model pixel i is at
@@ -437,6 +469,12 @@ def klt_tracks(
     if p0 is None:
         return empty, empty
     p1, ok = _lk_both_ways(gray_prev, gray_cur, p0, cfg, scale)
+    if cfg.gain_match > 0:  # an exposure step: track again on the current image brought to the previous one's
+        gain = _track_gain(gray_prev, gray_cur, p0.reshape(-1, 2)[ok], p1[ok])
+        if abs(gain - 1.0) > cfg.gain_match:
+            p1_g, ok_g = _lk_both_ways(gray_prev, cv2.convertScaleAbs(gray_cur, alpha=1.0 / gain), p0, cfg, scale)
+            if ok_g.sum() > ok.sum():
+                p1, ok = p1_g, ok_g
     return _to_input(p0.reshape(-1, 2)[ok], scale, origin), _to_input(p1[ok], scale, origin)
 
 

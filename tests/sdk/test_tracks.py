@@ -916,3 +916,34 @@ def test_the_reconstructor_tracks_the_whole_view_and_steps_as_refine_step():
             )
             # to 1e-6: the essential matrix's RANSAC ran on the tracks' thread, with that thread's random state
             assert np.abs(r.T_prev_cur - want).max() < 1e-6 and r.tracks["tracks"] > 0
+
+
+def test_an_exposure_step_is_tracked_again_at_the_previous_frames_brightness():
+    """A textured pair shifted by (2.3, 1.1) px whose second frame is 30%
+    darker, 45% darker or 40% brighter: plain LK (``gain_match`` 0) keeps
+    under an eighth of the tracks, each far off; with the default check
+    they all come back within 0.05 px of the shift (the 45% step through
+    the images' means, too few tracks being left to measure it on); without
+    a step the default gives the same tracks as the check off; a bad share
+    is a clear error."""
+    rng = np.random.default_rng(0)
+    base = cv2.GaussianBlur(rng.uniform(0, 255, (200, 300)).astype(np.float32), (0, 0), 2.0)
+    base = cv2.normalize(base, None, 30, 220, cv2.NORM_MINMAX)
+    g0 = base[40:166, 40:264].astype(np.uint8)
+    shifted = cv2.warpAffine(base, np.float32([[1, 0, 2.3], [0, 1, 1.1]]), (300, 200))[40:166, 40:264]
+    shift = np.array([2.3, 1.1])
+    assert TrackConfig().gain_match == 0.05
+    a_ref, b_ref = klt_tracks(g0, shifted.astype(np.uint8), TrackConfig(gain_match=0.0))
+    a_def, b_def = klt_tracks(g0, shifted.astype(np.uint8), TrackConfig())
+    assert len(a_ref) > 300 and np.array_equal(a_ref, a_def) and np.array_equal(b_ref, b_def)
+    for gain in (0.7, 0.55, 1.4):
+        g1 = np.clip(shifted * gain, 0, 255).astype(np.uint8)
+        a, b = klt_tracks(g0, g1, TrackConfig(gain_match=0.0))
+        assert len(a) < len(a_ref) / 8, gain
+        assert len(a) == 0 or np.median(np.linalg.norm(b - a - shift, axis=1)) > 0.3, gain
+        a, b = klt_tracks(g0, g1, TrackConfig())
+        assert len(a) >= 0.95 * len(a_ref), gain
+        assert np.median(np.linalg.norm(b - a - shift, axis=1)) < 0.05, gain
+    for bad in (-0.1, float("nan")):
+        with pytest.raises(ValueError, match="gain_match"):
+            TrackConfig(gain_match=bad)
