@@ -417,13 +417,14 @@ def _track_gain(g0: np.ndarray, g1: np.ndarray, p0: np.ndarray, p1: np.ndarray) 
     see the same surface: the median ratio of their 7x7 means."""
     import cv2
 
-    def at(g, p):
-        m = cv2.blur(g.astype(np.float32), (7, 7))
-        return cv2.remap(m, p[:, :1].astype(np.float32), p[:, 1:].astype(np.float32), cv2.INTER_LINEAR).ravel()
-
     if len(p0) < 8:  # the step lost nearly every track: the images' mean brightness instead
         m0, m1 = float(np.mean(g0)), float(np.mean(g1))
         return m1 / m0 if m0 >= 1.0 and m1 >= 1.0 else 1.0
+
+    def at(g, p):  # the 7x7 mean at each point, the box filter straight from the uint8 image
+        m = cv2.boxFilter(g, cv2.CV_32F, (7, 7))
+        return cv2.remap(m, p[:, :1].astype(np.float32), p[:, 1:].astype(np.float32), cv2.INTER_LINEAR).ravel()
+
     a, b = at(g0, p0), at(g1, p1)
     use = (a > 8) & (a < 247) & (b > 8) & (b < 247)
     return float(np.median(b[use] / a[use])) if use.sum() >= 8 else 1.0
